@@ -1,0 +1,5 @@
+import sys
+
+from echodrive.cli import main
+
+sys.exit(main())

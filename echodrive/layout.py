@@ -1,0 +1,69 @@
+"""The sensor layout and action set every part of echodrive agrees on.
+
+These are the paper's fixed choices (Section III-A/B): seven ultrasonic
+sensors at -75, -60, -30, 0, 30, 60, 75 degrees and four actions. They live in
+the tiny top-level package so that the simulator, the exporter, the on-car
+runtime and the device emulator share one definition without the runtime
+importing the simulator.
+
+Angles are measured from the car's heading, counter-clockwise positive, so
+negative angles look to the right. Sensor index 0 is the rightmost (-75 deg).
+"""
+
+from __future__ import annotations
+
+import enum
+
+import numpy as np
+
+NUM_SENSORS = 7
+SENSOR_ANGLES_DEG: tuple[float, ...] = (-75.0, -60.0, -30.0, 0.0, 30.0, 60.0, 75.0)  # [deg]
+RANGE_MIN_M = 0.02  # [m] HC-SR04 blind zone: closer objects read as this
+RANGE_MAX_M = 4.00  # [m] HC-SR04 rated range
+#: Reading reported when a ping gets no echo (nothing within range): the
+#: maximum range, so "nothing seen" and "far away" look alike to a policy.
+NO_ECHO_M = RANGE_MAX_M  # [m]
+RANGE_UNITS = "m"
+
+
+class Action(enum.IntEnum):
+    """The paper's four actions (Section II): the car moves at constant speed or stops."""
+
+    FORWARD = 0
+    STOP = 1
+    LEFT = 2
+    RIGHT = 3
+
+
+ACTION_NAMES: tuple[str, ...] = tuple(a.name for a in Action)
+
+
+def sensor_layout() -> dict:
+    """The layout as a JSON-ready dict, embedded in every exported model."""
+    return {
+        "num_sensors": NUM_SENSORS,
+        "sensor_angles_deg": list(SENSOR_ANGLES_DEG),
+        "range_min_m": RANGE_MIN_M,
+        "range_max_m": RANGE_MAX_M,
+        "no_echo_m": NO_ECHO_M,
+        "units": RANGE_UNITS,
+        "actions": list(ACTION_NAMES),
+    }
+
+
+def sensor_angles_rad() -> np.ndarray:
+    """Sensor angles relative to the heading, in radians, float64 ``(7,)``."""
+    return np.deg2rad(np.asarray(SENSOR_ANGLES_DEG, dtype=np.float64))
+
+
+#: Default motor duty [permille] per action, (left, right), indexed by Action.
+#: FORWARD drives both wheels at half duty; LEFT/RIGHT slow the inner wheel so
+#: the car turns at the simulator's turn rate while keeping its speed. The
+#: device emulator's drive model is calibrated so these reproduce the
+#: simulator's (speed, turn rate) for each action exactly.
+DEFAULT_DUTY_PERMILLE: tuple[tuple[int, int], ...] = (
+    (500, 500),  # FORWARD
+    (0, 0),  # STOP
+    (300, 700),  # LEFT
+    (700, 300),  # RIGHT
+)
