@@ -23,6 +23,7 @@ from echodrive.errors import EchodriveError
 COMMAND_MODULES = (
     "echodrive.sim.cli",
     "echodrive.train.cli",
+    "echodrive.train.export_cli",
     "echodrive.deploy.cli",
     "echodrive.firmware_bridge.cli",
     "echodrive.hil",
