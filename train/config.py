@@ -1,0 +1,169 @@
+"""Typed training settings: the epsilon schedule and each learner's hyperparameters.
+
+The tabular defaults are the paper's Algorithm 1 (learning rate 0.1, discount
+0.9). Table 2 lists learning rate 0.9 and discount 0.1 for MLP-SARSA; those are
+almost surely swapped (a discount of 0.1 looks barely one step ahead, and a
+step size of 0.9 diverges with any gradient optimiser), so ``preset="paper"``
+reproduces them literally and the default uses values that learn.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from echodrive.deploy.discretize import DEFAULT_BIN_EDGES_M, validate_edges
+
+from echodrive.errors import ConfigError
+
+ALGOS: tuple[str, ...] = ("q-learning", "sarsa", "mlp-sarsa")
+TABULAR_ALGOS: tuple[str, ...] = ("q-learning", "sarsa")
+PRESETS: tuple[str, ...] = ("default", "paper")
+#: The paper's training budget: 17,500 iterations, one episode each (Table 1).
+PAPER_ITERATIONS = 17_500
+#: Training-episode step limit; the paper's TP is "reached the limit uncrashed".
+DEFAULT_MAX_STEPS = 1000  # [steps] of CONTROL_PERIOD_S = 0.1 s, i.e. 100 s
+
+
+@dataclass(frozen=True)
+class EpsilonSchedule:
+    """Epsilon-greedy exploration, decaying linearly in completed episodes.
+
+    ``epsilon(n) = start + (end - start) * min(1, n / decay_episodes)``: the
+    F1 counts the behaviour policy's crashes, so exploration must fade early.
+    """
+
+    start: float = 0.2
+    end: float = 0.0
+    decay_episodes: int = 500  # [episodes]
+
+    def value(self, episodes_done: int) -> float:
+        """Epsilon after ``episodes_done`` completed training episodes."""
+        if self.decay_episodes <= 0:
+            return self.end
+        frac = min(1.0, max(0, episodes_done) / self.decay_episodes)
+        return self.start + (self.end - self.start) * frac
+
+    def validate(self) -> None:
+        for name in ("start", "end"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ConfigError(f"epsilon {name} must be in [0, 1], got {v}")
+        if self.decay_episodes < 0:
+            raise ConfigError(f"epsilon decay_episodes must be >= 0, got {self.decay_episodes}")
+
+
+@dataclass(frozen=True)
+class TabularHyperparameters:
+    """Q-learning and SARSA on a discretised state (paper, Algorithm 1)."""
+
+    learning_rate: float = 0.1  # paper, Algorithm 1
+    discount: float = 0.9  # paper, Algorithm 1
+    epsilon: EpsilonSchedule = EpsilonSchedule()
+    num_envs: int = 32  # parallel episodes in the vector env
+    #: Bin edges [m]; (len + 1) ** 7 states (4 bins -> 16,384 table rows).
+    bin_edges_m: tuple[float, ...] = DEFAULT_BIN_EDGES_M
+
+    def validate(self) -> None:
+        _check_unit("learning_rate", self.learning_rate)
+        _check_unit("discount", self.discount)
+        _check_positive("num_envs", self.num_envs)
+        self.epsilon.validate()
+        validate_edges(self.bin_edges_m)
+
+
+@dataclass(frozen=True)
+class MlpHyperparameters:
+    """MLP-SARSA (paper, Section II-B and Table 2) with a replay buffer."""
+
+    learning_rate: float = 1e-3  # Adam step size (Table 2 says 0.9: see module doc)
+    discount: float = 0.9  # Table 2 says 0.1: see module doc
+    epsilon: EpsilonSchedule = EpsilonSchedule()
+    num_envs: int = 32  # parallel episodes in the vector env
+    hidden: int = 256  # Table 2
+    batch_size: int = 64  # Table 2
+    buffer_size: int = 10_000  # Table 2, transitions
+    learning_starts: int = 1_000  # [transitions] before the first gradient step
+    train_every: int = 1  # [vector steps] between gradient steps
+    target_update_every: int = 250  # [gradient steps] between target-network copies
+    torch_threads: int = 1
+
+    def validate(self) -> None:
+        if not 0.0 < self.learning_rate <= 10.0:
+            raise ConfigError(f"learning_rate must be in (0, 10], got {self.learning_rate}")
+        _check_unit("discount", self.discount)
+        self.epsilon.validate()
+        for name in ("num_envs", "hidden", "batch_size", "buffer_size", "train_every"):
+            _check_positive(name, getattr(self, name))
+        for name in ("target_update_every", "torch_threads"):
+            _check_positive(name, getattr(self, name))
+        if self.learning_starts < 0:
+            raise ConfigError(f"learning_starts must be >= 0, got {self.learning_starts}")
+        if self.batch_size > self.buffer_size:
+            raise ConfigError("batch_size must not exceed buffer_size")
+
+
+Hyperparameters = TabularHyperparameters | MlpHyperparameters
+
+
+def _check_unit(name: str, value: float) -> None:
+    if not 0.0 <= value <= 1.0:
+        raise ConfigError(f"{name} must be in [0, 1], got {value}")
+
+
+def _check_positive(name: str, value: int) -> None:
+    if not isinstance(value, int) or value <= 0:
+        raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+
+
+def check_algo(algo: str) -> str:
+    """Return ``algo`` or raise ConfigError listing the known algorithms."""
+    if algo not in ALGOS:
+        raise ConfigError(f"unknown algorithm {algo!r}; choose one of {', '.join(ALGOS)}")
+    return algo
+
+
+def default_hyperparameters(algo: str, preset: str = "default") -> Hyperparameters:
+    """The hyperparameters of ``algo`` under ``preset`` ("default" or "paper")."""
+    check_algo(algo)
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    if algo in TABULAR_ALGOS:
+        return TabularHyperparameters()  # the paper's values are the defaults
+    if preset == "paper":
+        return MlpHyperparameters(learning_rate=0.9, discount=0.1)  # Table 2, literally
+    return MlpHyperparameters()
+
+
+def hyperparameters_to_json(hp: Hyperparameters) -> dict[str, Any]:
+    """A JSON-ready dict of ``hp`` (tuples become lists)."""
+    out = dataclasses.asdict(hp)
+    if "bin_edges_m" in out:
+        out["bin_edges_m"] = [float(e) for e in out["bin_edges_m"]]
+    return out
+
+
+def hyperparameters_from_json(algo: str, data: Any, source: str) -> Hyperparameters:
+    """Rebuild the hyperparameters of ``algo`` from JSON, or raise ConfigError naming ``source``."""
+    cls = TabularHyperparameters if algo in TABULAR_ALGOS else MlpHyperparameters
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: 'hyperparameters' must be an object")
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"{source}: unknown hyperparameters for {algo}: {', '.join(unknown)}")
+    kwargs = dict(data)
+    try:
+        if "epsilon" in kwargs:
+            kwargs["epsilon"] = EpsilonSchedule(**kwargs["epsilon"])
+        if "bin_edges_m" in kwargs:
+            kwargs["bin_edges_m"] = tuple(float(e) for e in kwargs["bin_edges_m"])
+        hp = cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{source}: bad hyperparameters: {exc}") from None
+    try:
+        hp.validate()
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    return hp
