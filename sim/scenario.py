@@ -1,0 +1,170 @@
+"""Typed scenario settings: the world's geometry, traffic and sensor model.
+
+Every field carries its unit; :func:`validate` names the field and the allowed
+range of anything out of bounds. The default scenario is ``urban``, a version
+of the paper's Figure 1: a ring road, a four-arm crossing with a roundabout
+at its centre, red vehicles on the lanes and orange random movers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+
+from echodrive.errors import ConfigError
+
+#: The paper's ego speed, 10 km/h (Section III-A).
+EGO_SPEED_MPS = 10.0 / 3.6  # [m/s]
+CONTROL_PERIOD_S = 0.1  # [s] one step of the environment
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """All settings of one world. Geometry is centred on the origin, y up."""
+
+    name: str = "urban"
+    # --- road network -----------------------------------------------------
+    map_half_size_m: float = 40.0  # [m] outer border is the square |x|,|y| <= this
+    road_width_m: float = 7.0  # [m] two lanes of 3.5 m
+    roundabout_radius_m: float = 11.0  # [m] outer edge of the circulating road
+    island_radius_m: float = 4.0  # [m] central island the car must go around
+    arc_segment_deg: float = 5.0  # [deg] polygon step of the roundabout's outer edge
+    # --- ego car (paper: constant 10 km/h while moving) ---------------------
+    ego_speed_mps: float = EGO_SPEED_MPS  # [m/s]
+    turn_rate_radps: float = 1.2  # [rad/s] LEFT/RIGHT yaw rate: 2.3 m turn radius at 10 km/h
+    ego_radius_m: float = 1.0  # [m] car modelled as a disc, like the paper's blue circle
+    control_period_s: float = CONTROL_PERIOD_S  # [s]
+    spawn_clearance_m: float = 8.0  # [m] no obstacle closer than this at reset
+    # --- traffic ----------------------------------------------------------
+    num_red: int = 8  # vehicles following the lanes and the roundabout
+    red_speed_min_mps: float = 1.0  # [m/s]
+    red_speed_max_mps: float = 2.5  # [m/s] below the ego's: the car cannot see behind it
+    red_radius_m: float = 1.0  # [m]
+    num_orange: int = 6  # animals / pedestrians moving at random, crossing roads
+    orange_speed_min_mps: float = 0.5  # [m/s]
+    orange_speed_max_mps: float = 1.5  # [m/s]
+    orange_radius_m: float = 0.4  # [m]
+    orange_turn_interval_s: float = 2.0  # [s] mean time between random heading changes
+    # --- HC-SR04 sensor model ---------------------------------------------
+    beam_width_deg: float = 15.0  # [deg] full cone, sampled by rays_per_sensor rays
+    rays_per_sensor: int = 5
+    range_noise_std_m: float = 0.0  # [m] Gaussian noise on the true distance, seeded
+    speed_of_sound_mps: float = 343.0  # [m/s] at 20 degC: echo time = 2 d / c
+    # --- episode ----------------------------------------------------------
+    max_steps: int = 1000  # truncation (paper's runs; the benchmark setting)
+    reward_step: float = 5.0  # paper, Section III-A
+    reward_crash: float = -500.0  # paper, Section III-A
+
+
+_RANGES: dict[str, tuple[float, float]] = {
+    "map_half_size_m": (20.0, 200.0),
+    "road_width_m": (3.0, 20.0),
+    "roundabout_radius_m": (3.0, 50.0),
+    "island_radius_m": (0.5, 45.0),
+    "arc_segment_deg": (0.5, 30.0),
+    "ego_speed_mps": (0.1, 20.0),
+    "turn_rate_radps": (0.05, 10.0),
+    "ego_radius_m": (0.05, 3.0),
+    "control_period_s": (0.001, 1.0),
+    "spawn_clearance_m": (0.0, 50.0),
+    "num_red": (0, 64),
+    "red_speed_min_mps": (0.0, 20.0),
+    "red_speed_max_mps": (0.0, 20.0),
+    "red_radius_m": (0.05, 3.0),
+    "num_orange": (0, 64),
+    "orange_speed_min_mps": (0.0, 20.0),
+    "orange_speed_max_mps": (0.0, 20.0),
+    "orange_radius_m": (0.05, 3.0),
+    "orange_turn_interval_s": (0.01, 1000.0),
+    "beam_width_deg": (0.0, 60.0),
+    "rays_per_sensor": (1, 31),
+    "range_noise_std_m": (0.0, 1.0),
+    "speed_of_sound_mps": (300.0, 400.0),
+    "max_steps": (1, 10_000_000),
+    "reward_step": (-1e6, 1e6),
+    "reward_crash": (-1e6, 1e6),
+}
+
+
+def validate(cfg: ScenarioConfig) -> ScenarioConfig:
+    """Return ``cfg`` if every field is in range, else raise ConfigError naming it."""
+    for f in dataclasses.fields(cfg):
+        if f.name == "name":
+            if not isinstance(cfg.name, str) or not cfg.name:
+                raise ConfigError(
+                    f"scenario field 'name' must be a non-empty string, got {cfg.name!r}"
+                )
+            continue
+        value = getattr(cfg, f.name)
+        lo, hi = _RANGES[f.name]
+        want_int = f.type in ("int", int)
+        ok_type = isinstance(value, int) if want_int else isinstance(value, (int, float))
+        if isinstance(value, bool) or not ok_type:
+            kind = "an integer" if want_int else "a number"
+            raise ConfigError(f"scenario field '{f.name}' must be {kind}, got {value!r}")
+        if not (math.isfinite(value) and lo <= value <= hi):
+            raise ConfigError(
+                f"scenario field '{f.name}' = {value!r} is outside the allowed range [{lo}, {hi}]"
+            )
+    _check_geometry(cfg)
+    return cfg
+
+
+def _check_geometry(cfg: ScenarioConfig) -> None:
+    half_road = cfg.road_width_m / 2
+    inner = cfg.map_half_size_m - cfg.road_width_m
+    if cfg.island_radius_m + 2 * cfg.ego_radius_m >= cfg.roundabout_radius_m:
+        raise ConfigError(
+            "scenario field 'island_radius_m' leaves no room for the car in the roundabout: "
+            f"needs island_radius_m + 2 * ego_radius_m < roundabout_radius_m ({cfg.roundabout_radius_m})"
+        )
+    if cfg.roundabout_radius_m <= half_road or cfg.roundabout_radius_m >= inner - 1.0:
+        raise ConfigError(
+            f"scenario field 'roundabout_radius_m' must lie in ({half_road}, {inner - 1.0}) "
+            "so the roundabout sits between the arms and the ring road"
+        )
+    if cfg.red_speed_min_mps > cfg.red_speed_max_mps:
+        raise ConfigError("scenario field 'red_speed_min_mps' must not exceed 'red_speed_max_mps'")
+    if cfg.orange_speed_min_mps > cfg.orange_speed_max_mps:
+        raise ConfigError(
+            "scenario field 'orange_speed_min_mps' must not exceed 'orange_speed_max_mps'"
+        )
+    if 2 * cfg.ego_radius_m >= cfg.road_width_m / 2:
+        raise ConfigError(
+            "scenario field 'ego_radius_m' is too large for a lane of half the road width"
+        )
+
+
+SCENARIOS: dict[str, ScenarioConfig] = {
+    "urban": ScenarioConfig(),
+    # Static world for debugging the sensor model and the learners' plumbing.
+    "empty-roads": ScenarioConfig(name="empty-roads", num_red=0, num_orange=0),
+}
+
+
+def get_scenario(scenario: str | ScenarioConfig = "urban", **overrides) -> ScenarioConfig:
+    """Look up a named scenario (or take a config), apply overrides, validate."""
+    if isinstance(scenario, ScenarioConfig):
+        cfg = scenario
+    else:
+        if scenario not in SCENARIOS:
+            raise ConfigError(
+                f"unknown scenario {scenario!r}; known: {', '.join(sorted(SCENARIOS))}"
+            )
+        cfg = SCENARIOS[scenario]
+    if overrides:
+        names = {f.name for f in dataclasses.fields(ScenarioConfig)}
+        for key in overrides:
+            if key not in names:
+                raise ConfigError(f"unknown scenario field {key!r}")
+        cfg = dataclasses.replace(cfg, **overrides)
+    return validate(cfg)
+
+
+def scenario_hash(cfg: ScenarioConfig) -> str:
+    """Hex SHA-256 of the canonical JSON of every field: names a world exactly."""
+    blob = json.dumps(dataclasses.asdict(cfg), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()
