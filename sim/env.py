@@ -15,7 +15,7 @@ reset with the same seeds, episode after episode.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -82,7 +82,7 @@ def _resolve(scenario: str | ScenarioConfig, max_steps: int | None) -> ScenarioC
 class UrbanEnv(gym.Env):
     """The paper's urban scene with one ego car and seven HC-SR04 readings as observation."""
 
-    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
+    metadata: ClassVar[dict] = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
 
     def __init__(
         self,

@@ -27,7 +27,7 @@ from echodrive.layout import NO_ECHO_M, RANGE_MIN_M
 
 US_PER_CM = 58  # [us/cm] HC-SR04 datasheet conversion of echo time to distance
 MAX_CM = 400  # [cm] readings at or beyond this are no-echo
-MIN_CM = int(round(RANGE_MIN_M * 100))  # [cm] blind zone floor
+MIN_CM = round(RANGE_MIN_M * 100)  # [cm] blind zone floor
 
 
 def ray_offsets_rad(beam_width_deg: float, rays_per_sensor: int) -> np.ndarray:
