@@ -17,17 +17,26 @@ _MAX_GROUP = 254
 
 
 def cobs_encode(data: bytes) -> bytes:
-    """Return ``data`` COBS-encoded: no 0x00 inside, delimiter not included."""
+    """Return ``data`` COBS-encoded: no 0x00 inside, delimiter not included.
+
+    Output matches the reference encoder byte for byte, including its one
+    special case: data ending in a full group gets no final code byte.
+    """
     out = bytearray()
-    for chunk in data.split(b"\x00"):
-        # Each zero-separated chunk becomes code+bytes groups of at most 254
-        # bytes; a full group (code 0xFF) carries no implied zero.
+    chunks = data.split(b"\x00")
+    last = len(chunks) - 1
+    for k, chunk in enumerate(chunks):
+        # Each zero-separated chunk becomes groups of at most 254 bytes; a full
+        # group (code 0xFF) carries no implied zero.
+        full_group = False
         while len(chunk) >= _MAX_GROUP:
             out.append(0xFF)
             out += chunk[:_MAX_GROUP]
             chunk = chunk[_MAX_GROUP:]
-        out.append(len(chunk) + 1)
-        out += chunk
+            full_group = True
+        if chunk or k < last or not full_group:
+            out.append(len(chunk) + 1)
+            out += chunk
     return bytes(out)
 
 

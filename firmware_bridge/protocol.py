@@ -18,6 +18,7 @@ This module is on the car's runtime path: stdlib and echodrive only.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 import operator
@@ -57,6 +58,7 @@ __all__ = [
     "decode_frame",
     "encode",
     "frame_bytes",
+    "frame_from_body",
     "sensor_frame_bytes",
     "wire_time_s",
 ]
@@ -257,27 +259,45 @@ def _as_int(where: str, value: object, lo: int, hi: int) -> int:
     return number
 
 
+_INT_ONLY = {int}
+
+
+def _is_plain(value: object, lo: int, hi: int) -> bool:
+    """True for a plain (non-bool) int in ``lo..hi``: the encoder's fast path."""
+    return type(value) is int and lo <= value <= hi
+
+
+def _checked_items(where: str, value: object, lo: int, hi: int) -> tuple[int, ...]:
+    """A per-sensor field as a tuple of NUM_SENSORS checked ints."""
+    try:
+        items = tuple(value)  # type: ignore[call-overload]
+    except TypeError:
+        raise ProtocolError(f"{where} must be a sequence of integers") from None
+    if len(items) != NUM_SENSORS:
+        raise ProtocolError(f"{where} has {len(items)} values; it needs {NUM_SENSORS}")
+    return tuple(_as_int(f"{where}[{i}]", v, lo, hi) for i, v in enumerate(items))
+
+
 def _normalised(message: Message, layout: _Layout) -> Message:
-    """A copy of ``message`` with every field checked and made a plain int."""
+    """``message`` with every field checked to be a plain int of its wire width.
+
+    Returns ``message`` itself when it already is (the common case), else a
+    copy with numpy integers and the like turned into ints.
+    """
     name = layout.msg_type.name
-    values: dict[str, object] = {"seq": _as_int(f"{name}.seq", message.seq, 0, _U8)}
-    for fname, lo, hi in layout.fields:
+    values: dict[str, object] = {}
+    for fname, lo, hi in (*layout.fields, ("seq", 0, _U8)):
         value = getattr(message, fname)
+        if isinstance(value, tuple) and len(value) == NUM_SENSORS:
+            if set(map(type, value)) == _INT_ONLY and lo <= min(value) and max(value) <= hi:
+                continue
+        elif _is_plain(value, lo, hi):
+            continue
         if fname in ("ranges_mm", "status"):
-            try:
-                items = tuple(value)
-            except TypeError:
-                raise ProtocolError(f"{name}.{fname} must be a sequence of integers") from None
-            if len(items) != NUM_SENSORS:
-                raise ProtocolError(
-                    f"{name}.{fname} has {len(items)} values; it needs {NUM_SENSORS}"
-                )
-            values[fname] = tuple(
-                _as_int(f"{name}.{fname}[{i}]", v, lo, hi) for i, v in enumerate(items)
-            )
+            values[fname] = _checked_items(f"{name}.{fname}", value, lo, hi)
         else:
             values[fname] = _as_int(f"{name}.{fname}", value, lo, hi)
-    return layout.cls(**values)
+    return dataclasses.replace(message, **values) if values else message
 
 
 def encode(message: Message) -> bytes:
@@ -297,6 +317,15 @@ def encode(message: Message) -> bytes:
     body = bytes((PROTOCOL_VERSION, layout.msg_type, clean.seq)) + layout.payload.pack(
         *layout.to_args(clean)
     )
+    return frame_from_body(body)
+
+
+def frame_from_body(body: bytes) -> bytes:
+    """Wrap header and payload bytes into a wire frame: CRC, COBS and delimiter.
+
+    Nothing in ``body`` is checked, so tests and the fuzzer can build frames
+    with a good CRC around a bad version, type, length or value.
+    """
     return cobs_encode(body + crc16(body).to_bytes(CRC_BYTES, "big")) + DELIMITER
 
 
