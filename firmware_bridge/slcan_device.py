@@ -148,7 +148,7 @@ class SlcanDevice:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def poll(self, timeout: float) -> list[can.Message]:
+    def poll(self, timeout: float = 0.0) -> list[can.Message]:
         """Wait up to ``timeout`` [s] for host input, answer commands, return its frames."""
         if self._closed:
             raise ValueError("SlcanDevice is closed")

@@ -1,0 +1,90 @@
+"""The CAN link: ``echodrive.dbc`` frames through a python-can bus.
+
+``can:slcan:/dev/ttyACM0`` (USB-CAN adapters), ``can:socketcan:can0`` (a Pi
+with an MCP2515 HAT) and ``can:virtual:NAME`` (in-process) differ only in the
+python-can interface; the codec (``can_codec.py``) checks every frame's CRC-8
+and alive counter and reassembles multi-frame messages.
+"""
+
+from __future__ import annotations
+
+import time
+
+import can
+from echodrive.firmware_bridge.can_codec import CanDecoder, CanEncoder, Node, frame_ids
+from echodrive.firmware_bridge.link import CanInterface, Link, LinkUrl, open_error
+from echodrive.firmware_bridge.messages import Message
+
+_STD_MASK = 0x7FF  # 11-bit identifiers
+SLCAN_POLL_S = 0.001  # [s] pyserial read timeout python-can's slcan polls with
+
+
+def _bus_kwargs(url: LinkUrl) -> dict:
+    """python-can constructor arguments for the URL's interface."""
+    if url.interface is CanInterface.SLCAN:
+        return {
+            "tty_baudrate": url.baud,
+            "bitrate": url.bitrate,
+            "sleep_after_open": url.settle_s,
+            "timeout": SLCAN_POLL_S,
+        }
+    if url.interface is CanInterface.VIRTUAL:
+        return {"receive_own_messages": False}
+    return {}
+
+
+class CanLink(Link):
+    """The host's node on the car's CAN bus (sends MotorCommand/Heartbeat, receives the rest)."""
+
+    _io_errors = (can.CanError, OSError)
+
+    def __init__(self, url: LinkUrl) -> None:
+        super().__init__(url)
+        self._encoder = CanEncoder(Node.HOST)
+        self._decoder = CanDecoder(Node.HOST)
+        filters = [
+            {"can_id": frame_id, "can_mask": _STD_MASK, "extended": False}
+            for frame_id in frame_ids(Node.DEVICE)
+        ]
+        try:
+            self._bus = can.Bus(
+                interface=url.interface.value,
+                channel=url.channel,
+                can_filters=filters,
+                **_bus_kwargs(url),
+            )
+        except (can.CanError, OSError, ValueError) as exc:
+            raise open_error(url, exc) from exc
+
+    def _send_internal(self, message: Message, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        for frame in self._encoder.encode(message):
+            self._bus.send(frame, timeout=max(0.0, deadline - time.monotonic()))
+
+    def _recv_internal(self, timeout: float) -> Message | None:
+        deadline = time.monotonic() + timeout
+        while True:
+            frame = self._bus.recv(timeout=max(0.0, deadline - time.monotonic()))
+            if frame is None:
+                return None
+            message = self._decoder.feed(frame)
+            if message is not None:
+                return message
+            if time.monotonic() >= deadline:
+                return None
+
+    def _close_internal(self) -> None:
+        self._bus.shutdown()
+
+    def _decoder_counters(self) -> dict[str, int]:
+        s = self._decoder.stats
+        return {
+            "crc_errors": s.crc_errors,
+            "framing_errors": s.malformed_frames,
+            "seq_gaps": s.seq_gaps,
+            "sequence_errors": s.sequence_errors,
+            "lost_frames": s.lost_frames,
+            "incomplete_messages": s.incomplete_messages,
+            "other_errors": s.out_of_range,
+            "foreign_frames": s.unknown_ids,
+        }

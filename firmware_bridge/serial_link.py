@@ -1,0 +1,80 @@
+"""The serial link: COBS frames (``protocol.py``) over a UART with pyserial."""
+
+from __future__ import annotations
+
+import collections
+import time
+
+import serial
+from echodrive.firmware_bridge import protocol
+from echodrive.firmware_bridge.link import Link, LinkUrl, open_error
+from echodrive.firmware_bridge.messages import Message
+
+from echodrive.errors import LinkError
+
+READ_CHUNK_BYTES = 4096  # upper bound per read; a sensor frame is a few dozen bytes
+
+
+class SerialLink(Link):
+    """A UART to the microcontroller, e.g. ``serial:/dev/ttyUSB0?baud=115200``.
+
+    The port is opened exclusively (a second host gets "busy" instead of
+    stealing bytes). Any pyserial URL works as the path, e.g. ``loop://``.
+    """
+
+    _io_errors = (OSError, serial.SerialException)
+
+    def __init__(self, url: LinkUrl) -> None:
+        super().__init__(url)
+        try:
+            self._port = serial.serial_for_url(
+                url.channel, baudrate=url.baud, timeout=0, write_timeout=0, exclusive=True
+            )
+        except (OSError, serial.SerialException, ValueError) as exc:
+            raise open_error(url, exc) from exc
+        self._decoder = protocol.FrameDecoder()
+        self._queue: collections.deque[Message] = collections.deque()
+        if url.settle_s > 0:
+            time.sleep(url.settle_s)  # boards that reset on open print boot noise first
+            self._port.reset_input_buffer()
+
+    def _send_internal(self, message: Message, timeout: float) -> None:
+        frame = protocol.encode(message)
+        self._port.write_timeout = timeout
+        try:
+            self._port.write(frame)
+        except serial.SerialTimeoutException as exc:
+            raise LinkError(
+                f"{self.url.text}: write timed out after {timeout:g} s, the device is not "
+                "reading; check it is powered and running, then reconnect with open_link"
+            ) from exc
+
+    def _recv_internal(self, timeout: float) -> Message | None:
+        deadline = time.monotonic() + timeout
+        while not self._queue:
+            remaining = max(0.0, deadline - time.monotonic())
+            self._port.timeout = remaining
+            waiting = self._port.in_waiting
+            data = self._port.read(min(max(1, waiting), READ_CHUNK_BYTES))
+            if data:
+                self._queue.extend(self._decoder.feed(data))
+            elif remaining <= 0.0:
+                return None
+        return self._queue.popleft()
+
+    def _close_internal(self) -> None:
+        self._port.close()
+
+    def _decoder_counters(self) -> dict[str, int]:
+        s = self._decoder.stats
+        return {
+            "crc_errors": s.crc_errors,
+            "framing_errors": s.framing_errors,
+            "seq_gaps": s.seq_gaps,
+            "sequence_errors": s.seq_repeats,
+            "lost_frames": s.seq_gaps,
+            "other_errors": (
+                s.bad_versions + s.unknown_types + s.bad_lengths + s.bad_values + s.oversize_frames
+            ),
+            "bytes_discarded": s.bytes_discarded,
+        }
