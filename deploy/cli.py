@@ -1,0 +1,214 @@
+"""``echodrive run`` (drive the car) and ``echodrive telemetry summarize``.
+
+Only the standard library is imported here; the runtime modules are imported
+inside the commands, so ``echodrive run`` on the car never pulls in torch or
+pygame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+import time
+
+log = logging.getLogger("echodrive.deploy.run")
+
+#: Summary fields repeated in the telemetry file's closing ``end`` event.
+END_EVENT_KEYS = (
+    "stop_reason",
+    "error",
+    "cycles",
+    "frames_received",
+    "frames_invalid",
+    "frames_lost",
+    "crc_errors",
+    "framing_errors",
+    "latency_us_p50",
+    "latency_us_p99",
+)
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text}")
+    return value
+
+
+def register(subparsers) -> None:
+    """Add ``run`` and ``telemetry`` to the central CLI."""
+    run = subparsers.add_parser(
+        "run",
+        help="drive the car: sensor frames in, policy, motor commands out",
+        description="Run an exported policy against the microcontroller link until "
+        "SIGINT/SIGTERM (or --max-steps / --duration). Motors get STOP on every exit path.",
+    )
+    run.add_argument(
+        "--model", required=True, help="policy.onnx or qtable.npz from echodrive export"
+    )
+    run.add_argument(
+        "--link",
+        required=True,
+        help="serial:/dev/ttyUSB0?baud=115200, can:slcan:/dev/ttyACM0, can:socketcan:can0",
+    )
+    run.add_argument("--config", help="car config TOML (default: built-in defaults)")
+    run.add_argument("--telemetry", help="append per-cycle JSON-lines records to this file")
+    run.add_argument("--max-steps", type=_positive_int, help="stop after N commands")
+    run.add_argument("--duration", type=_positive_float, help="stop after S seconds")
+    run.add_argument("--summary", help="write the run's figures as JSON here at exit (atomic)")
+    run.set_defaults(func=run_command)
+
+    telemetry = subparsers.add_parser("telemetry", help="read telemetry written by echodrive run")
+    sub = telemetry.add_subparsers(dest="telemetry_command", metavar="SUBCOMMAND")
+    summarize = sub.add_parser("summarize", help="print a telemetry file's figures, --plot them")
+    summarize.add_argument("file", help="telemetry .jsonl file")
+    summarize.add_argument("--plot", help="draw ranges and actions over time to this PNG")
+    summarize.add_argument("--run", type=int, help="only run N (1-based; -1 = last) of the file")
+    summarize.add_argument("--json", action="store_true", help="print JSON instead of text")
+    summarize.set_defaults(func=summarize_command)
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """Load config and model, open the link, drive; exit 0 on stop, 1 on a crash."""
+    stop = threading.Event()
+
+    def _on_signal(signum: int, _frame) -> None:
+        log.info("%s received: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return _drive(args, stop)
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+def _drive(args: argparse.Namespace, stop: threading.Event) -> int:
+    from echodrive.deploy.carconfig import load_car_config
+    from echodrive.deploy.policy import load_policy
+    from echodrive.deploy.runtime import ControlLoop, RunLimits, StopReason
+    from echodrive.deploy.telemetry import TelemetryWriter, write_json_atomic
+    from echodrive.firmware_bridge.link import open_link, parse_link_url
+
+    t_start = time.monotonic()
+    car = load_car_config(args.config)
+    parse_link_url(args.link)  # a bad URL is reported before anything else happens
+    policy = load_policy(args.model, expected_layout=car.expected_layout())
+    telemetry = None
+    if args.telemetry:
+        header = {
+            "model": str(args.model),
+            "model_kind": policy.kind,
+            "link": args.link,
+            "car": car.name,
+            "sensor_angles_deg": list(car.sensor_angles_deg),
+            "wire_duty_permille": [list(d) for d in car.wire_duty_permille],
+        }
+        telemetry = TelemetryWriter(
+            args.telemetry, header, fsync_period_s=car.timing.telemetry_fsync_period_s
+        )
+    loop = ControlLoop(policy, args.link, car, open_link, telemetry=telemetry)
+    try:
+        loop.open()  # LinkError (no port, busy, permission) -> exit 2, nothing was driven
+    except BaseException:
+        if telemetry is not None:
+            telemetry.close()
+        raise
+    start_s = time.monotonic() - t_start
+    log.info("driving %s (%s) on %s; ready in %.2f s", args.model, policy.kind, args.link, start_s)
+    reason, error = StopReason.ERROR, None
+    try:
+        reason = loop.run(stop, RunLimits(max_steps=args.max_steps, duration_s=args.duration))
+    except Exception as exc:  # the loop has already sent STOP
+        error = f"{type(exc).__name__}: {exc}"
+        log.critical("unexpected error, motors commanded STOP: %s", error, exc_info=True)
+    finally:
+        loop.close()
+        summary = loop.summary(reason, error=error)
+        summary.update(start_s=start_s, ready_monotonic_s=t_start + start_s)
+        if telemetry is not None:
+            end = {k: summary[k] for k in END_EVENT_KEYS}
+            telemetry.write_event(telemetry.now_s(), "end", **end)
+            telemetry.close()
+        if args.summary:
+            write_json_atomic(args.summary, summary)
+    log.info(
+        "stopped (%s): %d cycles, %d frames lost, %d invalid, %d watchdog trips, %d reconnects",
+        summary["stop_reason"],
+        summary["cycles"],
+        summary["frames_lost"],
+        summary["frames_invalid"],
+        len(summary["watchdog_trips"]),
+        len(summary["reconnects"]),
+    )
+    return 0 if error is None else 1
+
+
+def summarize_command(args: argparse.Namespace) -> int:
+    """Print the figures of each run in a telemetry file; optionally plot one."""
+    import json
+
+    from echodrive.deploy.telemetry import plot_telemetry, read_telemetry, summarize
+
+    from echodrive.errors import ConfigError
+
+    tel = read_telemetry(args.file)
+    runs = list(tel.runs)
+    if args.run is not None:
+        if not (1 <= args.run <= len(runs) or -len(runs) <= args.run <= -1):
+            raise ConfigError(f"--run {args.run}: {args.file} holds runs 1..{len(runs)}")
+        runs = [runs[args.run - 1 if args.run > 0 else args.run]]
+    summaries = [summarize(r) for r in runs]
+    if args.json:
+        out = [{"header": r.header, **s.to_dict()} for r, s in zip(runs, summaries, strict=True)]
+        print(json.dumps(out, indent=2))
+    else:
+        for r, s in zip(runs, summaries, strict=True):
+            print(_summary_text(tel.path, r.header, s))
+        if tel.torn_last_line:
+            print("note: the last line was incomplete (power cut or crash) and was skipped")
+    if args.plot:
+        plot_telemetry(runs[-1], args.plot)
+        print(f"plot written to {args.plot}")
+    return 0
+
+
+def _summary_text(path, header: dict, s) -> str:
+    """The human-readable block of one run."""
+
+    def us(x: float | None) -> str:
+        return "n/a" if x is None else f"{x:.0f}"
+
+    total = max(1, s.cycles)
+    actions = "  ".join(f"{k} {100.0 * v / total:.1f}%" for k, v in s.action_counts.items())
+    lines = [
+        f"{path}: model {header.get('model', '?')} on {header.get('link', '?')}, "
+        f"car {header.get('car', '?')}",
+        f"  cycles           {s.cycles} in {s.duration_s:.2f} s ({s.cycle_rate_hz:.1f} Hz)",
+        f"  latency          p50 {us(s.latency_us_p50)} us, p99 {us(s.latency_us_p99)} us, "
+        f"max {us(s.latency_us_max)} us (frame received -> command sent)",
+        f"  frames missing   {s.frames_missing} (outside outages), invalid {s.invalid_frames}",
+        f"  watchdog trips   {s.watchdog_trips} (stopped {s.watchdog_stopped_s:.2f} s)",
+        f"  reconnects       {s.reconnects}",
+        f"  actions          {actions}",
+        "  closest reading  "
+        + ("n/a" if s.min_range_m is None else f"{s.min_range_m:.2f} m")
+        + f", no echo in {100.0 * s.no_echo_fraction:.1f}% of readings",
+    ]
+    if s.end is not None:
+        lines.append(
+            f"  runtime counters frames received {s.end.get('frames_received')}, "
+            f"lost {s.end.get('frames_lost')}, crc errors {s.end.get('crc_errors')}, "
+            f"stop reason {s.end.get('stop_reason')}"
+        )
+    return "\n".join(lines)
