@@ -35,6 +35,7 @@ from echodrive.errors import InvalidActionError
 from echodrive.layout import NO_ECHO_M, NUM_SENSORS, RANGE_MIN_M, Action
 
 COLLISION_NAMES: tuple[str | None, ...] = (None, "obstacle", "border")
+_AUTORESET_NAMES = {"next_step": AutoresetMode.NEXT_STEP, "same_step": AutoresetMode.SAME_STEP}
 _PARALLEL_FROM = 16  # envs: below this the serial driver's lower call overhead wins
 
 
@@ -195,7 +196,7 @@ class UrbanVectorEnv(gym.vector.VectorEnv):
             or num_envs < 1
         ):
             raise InvalidActionError(f"num_envs must be a positive integer, got {num_envs!r}")
-        mode = AutoresetMode(autoreset_mode)
+        mode = _AUTORESET_NAMES.get(autoreset_mode, autoreset_mode)
         if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
             raise InvalidActionError(
                 f"autoreset_mode {autoreset_mode!r}: use 'next_step' or 'same_step'"

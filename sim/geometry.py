@@ -24,11 +24,15 @@ def ray_segment(ox, oy, dx, dy, x1, y1, x2, y2):
     px, py = x1 - ox, y1 - oy
     denom = dx * ey - dy * ex
     if abs(denom) > _EPS * (abs(ex) + abs(ey)):
-        t = (px * ey - py * ex) / denom
-        u = (px * dy - py * dx) / denom
-        if t >= 0.0 and -1e-12 <= u <= 1.0 + 1e-12:
-            return t
-        return INF
+        # t = tn / denom along the ray, u = un / denom along the segment; reject
+        # misses by sign before paying for the division.
+        tn = px * ey - py * ex
+        un = px * dy - py * dx
+        if denom < 0.0:
+            tn, un, denom = -tn, -un, -denom
+        if tn < 0.0 or un < -1e-12 * denom or un > (1.0 + 1e-12) * denom:
+            return INF
+        return tn / denom
     # Parallel: only a collinear segment can be hit.
     if abs(px * dy - py * dx) > 1e-9:
         return INF

@@ -132,10 +132,14 @@ def _cell(x, y, gorigin, gshape, cell):
 @numba.njit(cache=True)
 def _sense(i, P, angles, offsets, segs, circles, gorigin, gshape, cstart, citems, ego, red_xy,
            org, rng, out):  # fmt: skip
-    """Write the seven quantised HC-SR04 readings of environment i into out[i]."""
+    """Write the seven quantised HC-SR04 readings of environment i into out[i].
+
+    ``angles`` and ``offsets`` hold (cos, sin) of the sensor axes relative to
+    the heading and of the ray offsets inside a beam.
+    """
     x, y, h = ego[i, 0], ego[i, 1], ego[i, 2]
     er = P[P_EGO_R]
-    reach = P[P_RANGE] + 2.0 * er
+    reach = P[P_RANGE] + er + 0.05  # [m] sensors sit on the body; rays end at the max range
     # Obstacles that any ray could reach this step.
     n_red, n_org = red_xy.shape[1], org.shape[1]
     near = np.empty((n_red + n_org, 3))
@@ -150,23 +154,31 @@ def _sense(i, P, angles, offsets, segs, circles, gorigin, gshape, cstart, citems
         if (org[i, j, 0] - x) ** 2 + (org[i, j, 1] - y) ** 2 < lim * lim:
             near[m, 0], near[m, 1], near[m, 2] = org[i, j, 0], org[i, j, 1], P[P_ORG_R]
             m += 1
+    # Border segments within reach of the car, from its culling cell.
     c = _cell(x, y, gorigin, gshape, P[P_CELL])
-    c0, c1 = cstart[c], cstart[c + 1]
+    cand = np.empty(cstart[c + 1] - cstart[c], dtype=np.int64)
+    nc = 0
+    for n in range(cstart[c], cstart[c + 1]):
+        sg = citems[n]
+        if point_segment_distance(x, y, segs[sg, 0], segs[sg, 1], segs[sg, 2], segs[sg, 3]) < reach:
+            cand[nc] = sg
+            nc += 1
+    ch, sh = math.cos(h), math.sin(h)
     for k in range(angles.shape[0]):
-        a = h + angles[k]
-        sx, sy = x + er * math.cos(a), y + er * math.sin(a)
+        ux = ch * angles[k, 0] - sh * angles[k, 1]  # sensor axis, rotated into the world
+        uy = sh * angles[k, 0] + ch * angles[k, 1]
+        sx, sy = x + er * ux, y + er * uy
         best = INF
         for q in range(offsets.shape[0]):
-            b = a + offsets[q]
-            dx, dy = math.cos(b), math.sin(b)
-            for n in range(c0, c1):
-                sg = citems[n]
+            dx = ux * offsets[q, 0] - uy * offsets[q, 1]
+            dy = uy * offsets[q, 0] + ux * offsets[q, 1]
+            for n in range(nc):
+                sg = cand[n]
                 t = ray_segment(sx, sy, dx, dy, segs[sg, 0], segs[sg, 1], segs[sg, 2], segs[sg, 3])
                 best = min(best, t)
             for n in range(circles.shape[0]):
-                best = min(
-                    best, ray_circle(sx, sy, dx, dy, circles[n, 0], circles[n, 1], circles[n, 2])
-                )
+                t = ray_circle(sx, sy, dx, dy, circles[n, 0], circles[n, 1], circles[n, 2])
+                best = min(best, t)
             for n in range(m):
                 best = min(best, ray_circle(sx, sy, dx, dy, near[n, 0], near[n, 1], near[n, 2]))
         if P[P_NOISE] > 0.0 and best < INF:
@@ -345,8 +357,10 @@ class BatchWorld:
         self._geo = (g.segments, g.circles, g.grid_origin, g.grid_shape, g.cell_start, g.cell_items,
                      g.route_points, g.route_cum, g.route_start, g.route_length)  # fmt: skip
         self.params = scenario_params(cfg)
-        self.angles = sensor_angles_rad()
-        self.offsets = ray_offsets_rad(cfg.beam_width_deg, cfg.rays_per_sensor)
+        ang = sensor_angles_rad()
+        off = ray_offsets_rad(cfg.beam_width_deg, cfg.rays_per_sensor)
+        self.angles = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        self.offsets = np.stack([np.cos(off), np.sin(off)], axis=1)
         r, o = cfg.num_red, cfg.num_orange
         self.ego = np.zeros((n, 3))
         self.steps = np.zeros(n, dtype=np.int64)
