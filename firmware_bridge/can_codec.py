@@ -253,9 +253,9 @@ class CanDecoderStats:
     lost_frames: int = 0  # frames missing by the alive counter (accepted steps of 2..MAX)
     incomplete_messages: int = 0  # multi-frame messages dropped for a missing/bad part
     seq_gaps: int = 0  # missing message seq numbers, per message type
-    malformed_frames: int = 0  # wrong DLC, remote, extended-ID or FD frames on our IDs
+    malformed_frames: int = 0  # wrong DLC, remote or FD frames on our IDs
     out_of_range: int = 0  # CRC-valid frames with a value outside the DBC range
-    unknown_ids: int = 0  # frames not addressed to this node (ignored)
+    unknown_ids: int = 0  # frames not addressed to this node, extended IDs (ignored)
 
     @property
     def sequence_errors(self) -> int:
@@ -292,14 +292,14 @@ class CanDecoder:
 
     def feed(self, frame: can.Message) -> Message | None:
         """Take one received frame; return the message it completes, if any."""
-        route = self._routes.get(frame.arbitration_id)
+        route = None if frame.is_extended_id else self._routes.get(frame.arbitration_id)
         if route is None or frame.is_error_frame:
             self.stats.unknown_ids += 1
             return None
         spec, part_index, part = route
         key = part.name if len(spec.part_names) == 1 else spec.part_names[0]
         data = bytes(frame.data)
-        if frame.is_extended_id or frame.is_remote_frame or frame.is_fd or len(data) != FRAME_BYTES:
+        if frame.is_remote_frame or frame.is_fd or len(data) != FRAME_BYTES:
             self.stats.malformed_frames += 1
             self._drop(spec, key, None)
             return None
