@@ -27,7 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from echodrive.firmware_bridge.cobs import cobs_decode, cobs_encode
-from echodrive.firmware_bridge.crc import CRC_NAME, CRC_RESIDUE, crc16
+from echodrive.firmware_bridge.crc import CRC_NAME, crc16
 from echodrive.firmware_bridge.messages import (
     MAX_RANGE_MM,
     MIN_RANGE_MM,
@@ -112,6 +112,7 @@ _STATUS_MASK = int(
 )
 _NO_ECHO_BIT = int(SensorStatus.NO_ECHO)  # plain int: IntFlag arithmetic is slow
 _STATUS_OK = frozenset(range(_STATUS_MASK + 1))
+_HAS_NO_ECHO_BIT = frozenset(v for v in range(256) if v & _NO_ECHO_BIT)
 _FAULT_MASK = 0
 for _flag in FaultFlags:
     _FAULT_MASK |= int(_flag)
@@ -131,10 +132,11 @@ def _sensor_problem(m: SensorFrame) -> str | None:
     if not _STATUS_OK.issuperset(m.status):
         i, v = next((i, v) for i, v in enumerate(m.status) if v not in _STATUS_OK)
         return f"status[{i}]=0x{v:02X} has bits outside SensorStatus (mask 0x{_STATUS_MASK:02X})"
-    if any(m.status):
-        for i, (r, s) in enumerate(zip(m.ranges_mm, m.status, strict=True)):
-            if s & _NO_ECHO_BIT and r != NO_ECHO_MM:
-                return f"status[{i}] says NO_ECHO but ranges_mm[{i}]={r}, not {NO_ECHO_MM}"
+    if not _HAS_NO_ECHO_BIT.isdisjoint(m.status):
+        ranges = m.ranges_mm
+        for i, s in enumerate(m.status):
+            if s & _NO_ECHO_BIT and ranges[i] != NO_ECHO_MM:
+                return f"status[{i}] says NO_ECHO but ranges_mm[{i}]={ranges[i]}, not {NO_ECHO_MM}"
     return None
 
 
@@ -338,7 +340,9 @@ def _parse(encoded: bytes) -> Message | tuple[Reject, str]:
         return Reject.FRAMING, "not valid COBS"
     if len(frame) < HEADER_BYTES + CRC_BYTES:
         return Reject.FRAMING, f"{len(frame)} bytes is shorter than header and CRC"
-    if crc16(frame) != CRC_RESIDUE:
+    # Compare with the received CRC instead of checking for a zero residue:
+    # the residue of a good frame stays zero when 0x00 bytes are appended.
+    if crc16(frame[:-CRC_BYTES]) != (frame[-2] << 8 | frame[-1]):
         return Reject.CRC, "CRC mismatch"
     if frame[0] != PROTOCOL_VERSION:
         return Reject.VERSION, f"version {frame[0]}, expected {PROTOCOL_VERSION}"
