@@ -293,6 +293,8 @@ class DeviceEmulator:
         self._stall_done = self._disconnect_done = False
         self._obs = np.zeros(NUM_SENSORS, dtype=np.float32)
         self._episode_seed = config.seed
+        self._next_sweep_s: float | None = None  # [monotonic s] realtime schedule
+        self._next_status_s = 0.0  # [monotonic s]
         self._closed = False
         self._begin_episode()
 
@@ -492,12 +494,12 @@ class DeviceEmulator:
         """One control period: sweep out, then obey commands until the next sweep is due."""
         cfg = self.config
         now = time.monotonic()
-        if not hasattr(self, "_next_sweep_s"):
+        if self._next_sweep_s is None:  # first call: sweep now, the world starts
             self._next_sweep_s = now
             self._next_status_s = now + cfg.status_period_s
+        elif now >= self._next_sweep_s:
+            self._step_world()  # the period since the last sweep, at the current duty
         if now >= self._next_sweep_s:
-            if self._counts["sensor_frames_sent"] or self._down_until is not None:
-                self._step_world()
             if self.finished.is_set():
                 return
             self._send_sweep()
@@ -532,7 +534,7 @@ class DeviceEmulator:
             stop.wait(spec.stall.duration_s)  # frozen: no reads, no writes, world paused
             self._counts["rx_discarded_after_stall"] += self.transport.discard_input()
             self._flags |= FaultFlags.RX_OVERFLOW
-            if hasattr(self, "_next_sweep_s"):
+            if self._next_sweep_s is not None:
                 self._next_sweep_s = time.monotonic()
         d = spec.disconnect
         if d and not self._disconnect_done and d.at.reached(elapsed, sent):

@@ -1,0 +1,142 @@
+"""``echodrive emulate``: run the emulated microcontroller on a pty for a host to drive.
+
+Only stdlib at import time: the emulator (numpy, the simulator) loads when the
+command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import sys
+import tempfile
+import threading
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``echodrive emulate`` to the central CLI."""
+    p = subparsers.add_parser(
+        "emulate",
+        help="emulate the car's microcontroller on a pty (serial or slcan CAN)",
+        description=(
+            "Emulate the microcontroller in the simulated world. Prints 'serial PATH' or "
+            "'can-slcan PATH' as the first stdout line; PATH stays valid across simulated "
+            "disconnects. Exits 0 on SIGTERM/SIGINT or after --episodes episodes."
+        ),
+    )
+    p.add_argument("--link-kind", choices=("serial", "can"), default="serial")
+    p.add_argument(
+        "--port",
+        default=None,
+        help="path of the stable link to create (default: a new temp folder), "
+        "or an existing serial device to speak on",
+    )
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED+i (default 0)")
+    p.add_argument(
+        "--faults", default="", help="fault spec, e.g. drop=0.01,flip=0.001 (docs/emulator.md)"
+    )
+    p.add_argument("--render", action="store_true", help="draw the world with pygame")
+    p.add_argument("--scenario", default="urban")
+    p.add_argument("--episodes", type=int, default=None, help="exit 0 after K episodes")
+    p.add_argument("--max-steps", type=int, default=1000, help="steps per episode (default 1000)")
+    p.add_argument("--baud", type=int, default=115200, help="[bit/s] serial rate (realtime pacing)")
+    p.add_argument("--summary", default=None, help="write the run summary JSON here at exit")
+    p.add_argument(
+        "--watchdog-frames",
+        type=int,
+        default=5,
+        help="lockstep: missed exchanges in a row that stop the motors (default 5)",
+    )
+    p.add_argument(
+        "--reply-timeout-ms",
+        type=float,
+        default=50.0,
+        help="lockstep: wait this long for the command answering a frame (default 50)",
+    )
+    p.set_defaults(func=run_emulate)
+
+
+def write_json_atomic(path: str | os.PathLike, data: dict) -> None:
+    """Write ``data`` as JSON via a temp file in the same folder, fsync, os.replace."""
+    target = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump(data, f, indent=2)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def _config_from_args(args: argparse.Namespace):
+    from echodrive.firmware_bridge.emulator import EmulatorConfig, LinkKind, Mode
+    from echodrive.firmware_bridge.faults import parse_fault_spec
+
+    from echodrive.errors import ConfigError
+
+    if args.summary is not None and not Path(args.summary).resolve().parent.is_dir():
+        raise ConfigError(f"--summary {args.summary}: folder does not exist")
+    if args.episodes is not None and args.episodes < 1:
+        raise ConfigError(f"--episodes {args.episodes}: must be >= 1")
+    if args.reply_timeout_ms <= 0:
+        raise ConfigError(f"--reply-timeout-ms {args.reply_timeout_ms}: must be > 0")
+    return EmulatorConfig(
+        link_kind=LinkKind.SERIAL if args.link_kind == "serial" else LinkKind.CAN_SLCAN,
+        port=args.port,
+        mode=Mode(args.mode),
+        seed=args.seed,
+        faults=parse_fault_spec(args.faults),
+        scenario=args.scenario,
+        episodes=args.episodes,
+        max_steps=args.max_steps,
+        baud=args.baud,
+        watchdog_frames=args.watchdog_frames,
+        reply_timeout_s=args.reply_timeout_ms / 1000.0,
+        render=args.render,
+    )
+
+
+def run_emulate(args: argparse.Namespace) -> int:
+    """Open the port, announce it, serve until SIGTERM/SIGINT or the episode budget; exit 0."""
+    config = _config_from_args(args)
+    from echodrive.firmware_bridge.emulator import DeviceEmulator
+
+    from echodrive.errors import ConfigError
+
+    if config.render:
+        try:
+            import pygame  # noqa: F401
+        except ImportError:
+            raise ConfigError("--render needs pygame: pip install 'echodrive[sim]'") from None
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        with DeviceEmulator(config) as emu:
+            print(emu.announcement, flush=True)
+            try:
+                emu.run(stop)
+            finally:  # a summary even when the loop died: it says what happened
+                summary = emu.summary()
+                if args.summary is not None:
+                    write_json_atomic(args.summary, summary)
+        outcome = {k: summary[k] for k in ("tp", "fp", "fn", "f1")}
+        print(json.dumps({"episodes": len(summary["episodes"]), **outcome}), flush=True)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    sys.stdout.flush()
+    return 0
