@@ -1,0 +1,406 @@
+"""``echodrive export``: a trained run -> files the car (or a microcontroller) can run.
+
+- MLP-SARSA -> ``policy.onnx``: input ``ranges`` float32 ``[batch, 7]`` [m],
+  output ``q_values`` float32 ``[batch, 4]``, input scaling inside the graph,
+  metadata in model-level ``metadata_props`` (each value a JSON string).
+- Q-learning / SARSA -> ``qtable.npz`` (see ``deploy.policy.NPZ_KEYS``) and
+  ``qtable.h`` (see ``deploy.cheader``).
+
+Every export measures parity on ``parity_count`` states (half from simulator
+rollouts with random actions, half uniform in ``[RANGE_MIN_M, RANGE_MAX_M]``)
+by loading the written bytes with the car's own loader, and records it in
+``export_report.json``. Files are built in a hidden staging folder inside the
+output folder and renamed into place only when every check has passed, so a
+failed export leaves no policy file behind (only the report, saying why).
+
+The ONNX exporter is ``torch.onnx.export(dynamo=True)``: the TorchScript
+exporter (``dynamo=False``) is deprecated since torch 2.9 and slated for
+removal, and for this graph both emit the same five nodes (Sub, Mul, Gemm,
+Relu, Gemm). Opset 18 and IR version 10 load in onnxruntime >= 1.22.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from echodrive.deploy import cheader
+from echodrive.deploy.discretize import state_index
+from echodrive.deploy.policy import (
+    ONNX_INPUT,
+    ONNX_OUTPUT,
+    Policy,
+    TablePolicy,
+    load_policy,
+    make_metadata,
+    table_arrays,
+    table_npz_bytes,
+)
+from echodrive.train.checkpoint import RunArtifacts, atomic_write_bytes, atomic_write_json, load_run
+from echodrive.train.config import TABULAR_ALGOS
+
+from echodrive.errors import ConfigError, ModelFormatError
+from echodrive.layout import NUM_SENSORS, RANGE_MAX_M, RANGE_MIN_M
+
+log = logging.getLogger(__name__)
+
+ONNX_FILE = "policy.onnx"
+NPZ_FILE = "qtable.npz"
+HEADER_FILE = "qtable.h"
+REPORT_FILE = "export_report.json"
+REPORT_FORMAT = "echodrive-export-report"
+FORMATS: tuple[str, ...] = ("onnx", "npz", "header")
+FORMAT_FILES = {"onnx": ONNX_FILE, "npz": NPZ_FILE, "header": HEADER_FILE}
+OPSET = 18  # <= 20, and onnxruntime 1.22 runs every op of this graph at it
+IR_VERSION = 10  # onnxruntime 1.22 loads IR <= 11
+MAX_ABS_DQ = 1e-5  # issue 4: max |Q_onnx - Q_torch| over the parity states
+PARITY_STATES = 100_000  # issue 4: at least this many states per parity check
+SINGLE_SAMPLE_STATES = 2_000  # states also run one by one through Policy.act()
+ROLLOUT_ENVS = 200  # parallel rollouts for the simulator half of the states
+
+
+@dataclass(frozen=True)
+class ParityStates:
+    """States [m] float32 ``(n, 7)`` from simulator rollouts and uniform in range."""
+
+    rollout: np.ndarray
+    uniform: np.ndarray
+
+    @property
+    def all(self) -> np.ndarray:
+        return np.concatenate([self.rollout, self.uniform])
+
+
+def parity_states(scenario: str, count: int, seed: int) -> ParityStates:
+    """``count`` states: ``count // 2`` observed in rollouts of ``scenario``, the rest uniform."""
+    from echodrive.sim import UrbanVectorEnv
+
+    if count < 2:
+        raise ConfigError(f"parity needs at least 2 states, got {count}")
+    rng = np.random.default_rng(seed)
+    n_roll = count // 2
+    env = UrbanVectorEnv(ROLLOUT_ENVS, scenario, autoreset_mode="same_step")
+    try:
+        obs, _ = env.reset(seed=seed)
+        chunks, have = [obs], len(obs)
+        while have < n_roll:
+            obs, *_ = env.step(rng.integers(0, 4, ROLLOUT_ENVS))
+            chunks.append(obs)
+            have += len(obs)
+    finally:
+        env.close()
+    rollout = np.concatenate(chunks)[:n_roll].astype(np.float32)
+    uniform = rng.uniform(RANGE_MIN_M, RANGE_MAX_M, (count - n_roll, NUM_SENSORS))
+    return ParityStates(rollout, uniform.astype(np.float32))
+
+
+def _torch_q(net: Any, states: np.ndarray, chunk: int = 16_384) -> np.ndarray:
+    import torch
+
+    with torch.no_grad():
+        parts = [
+            net(torch.from_numpy(states[i : i + chunk])).numpy()
+            for i in range(0, len(states), chunk)
+        ]
+    return np.concatenate(parts).astype(np.float32)
+
+
+def _single_sample_mismatches(policy: Policy, states: np.ndarray, batch_actions: np.ndarray) -> int:
+    """How often ``act()`` (the car's one-reading path) disagrees with ``act_batch``."""
+    n = min(SINGLE_SAMPLE_STATES, len(states))
+    return sum(int(policy.act(states[i])) != int(batch_actions[i]) for i in range(n))
+
+
+def onnx_parity(policy: Policy, net: Any, states: ParityStates) -> dict[str, Any]:
+    """Compare the loaded ONNX policy with the torch network on every parity state.
+
+    A greedy flip needs torch's two best Q-values within ``2 * max|dQ|``, so
+    with ``max|dQ| <= MAX_ABS_DQ`` flips can only happen at such near-ties;
+    they are counted, never hidden, and any flip outside a near-tie fails.
+    """
+    report: dict[str, Any] = {"states": 0}
+    worst, flips, unexplained, ties = 0.0, 0, 0, 0
+    for name, s in (("rollout", states.rollout), ("uniform", states.uniform)):
+        q_t = _torch_q(net, s)
+        q_o = np.concatenate(
+            [policy.q_values_batch(s[i : i + 16_384]) for i in range(0, len(s), 16_384)]
+        )
+        dq = float(np.abs(q_o - q_t).max())
+        a_t, a_o = q_t.argmax(axis=1), q_o.argmax(axis=1)
+        top2 = np.sort(q_t, axis=1)[:, -2:]
+        near_tie = (top2[:, 1] - top2[:, 0]) <= 2 * MAX_ABS_DQ
+        flip = a_t != a_o
+        report[name] = {"states": len(s), "max_abs_dq": dq, "greedy_mismatches": int(flip.sum())}
+        report["states"] += len(s)
+        worst = max(worst, dq)
+        flips += int(flip.sum())
+        unexplained += int((flip & ~near_tie).sum())
+        ties += int(near_tie.sum())
+    all_states = states.all
+    single = _single_sample_mismatches(policy, all_states, policy.act_batch(all_states))
+    report.update(
+        max_abs_dq=worst,
+        max_abs_dq_limit=MAX_ABS_DQ,
+        greedy_mismatches=flips,
+        greedy_mismatches_not_near_tie=unexplained,
+        torch_near_ties=ties,
+        single_sample_states=min(SINGLE_SAMPLE_STATES, len(all_states)),
+        single_sample_mismatches=single,
+        passed=worst <= MAX_ABS_DQ and unexplained == 0 and single == 0,
+    )
+    return report
+
+
+def table_parity(
+    q_table: np.ndarray,
+    bin_edges_m: np.ndarray,
+    policy: TablePolicy,
+    states: ParityStates,
+    c_exe: Path | None,
+    c_skip_reason: str | None = None,
+) -> dict[str, Any]:
+    """Greedy actions of the float table vs the loaded npz vs the compiled C lookup.
+
+    The C lookup takes whole millimetres, so it is compared on the states
+    rounded to millimetres (plus every ``m`` in 0..4001 mm on all seven
+    sensors at once, which crosses every bin edge), against the float table
+    at ``float32(m / 1000)`` metres.
+    """
+    s = states.all
+    float_greedy = q_table[state_index(s, bin_edges_m)].argmax(axis=1)
+    npz_actions = policy.act_batch(s)
+    dequant = policy.q_values_batch(s).argmax(axis=1)
+    rows_deq = policy.q_fixed.argmax(axis=1) != q_table.argmax(axis=1)
+    report: dict[str, Any] = {
+        "states": len(s),
+        "npz_mismatches": int((npz_actions != float_greedy).sum()),
+        "single_sample_states": min(SINGLE_SAMPLE_STATES, len(s)),
+        "single_sample_mismatches": _single_sample_mismatches(policy, s, npz_actions),
+        "dequantized_argmax_differs_states": int((dequant != float_greedy).sum()),
+        "dequantized_argmax_differs_rows": int(rows_deq.sum()),
+        "table_rows": len(q_table),
+        "rows_all_tied": int((q_table == q_table[:, :1]).all(axis=1).sum()),
+        "tie_rule": "lowest action id (np.argmax order: FORWARD, STOP, LEFT, RIGHT)",
+    }
+    sweep = np.repeat(np.arange(0, 4002)[:, None], NUM_SENSORS, axis=1)
+    mm = np.concatenate([cheader.metres_to_mm(s), sweep])
+    at_mm = cheader.mm_to_metres(mm)
+    want = q_table[state_index(at_mm, bin_edges_m)].argmax(axis=1)
+    report["npz_mm_states"] = len(mm)
+    report["npz_mm_mismatches"] = int((policy.act_batch(at_mm) != want).sum())
+    if c_exe is None:
+        report.update(c_states=0, c_mismatches=None, c_skipped=c_skip_reason or "no C lookup")
+    else:
+        c_actions = cheader.run_lookup(c_exe, mm)
+        report.update(c_states=len(mm), c_mismatches=int((c_actions != want).sum()), c_skipped=None)
+    report["passed"] = (
+        report["npz_mismatches"] == 0
+        and report["single_sample_mismatches"] == 0
+        and report["npz_mm_mismatches"] == 0
+        and report["c_mismatches"] in (0, None)
+    )
+    return report
+
+
+@contextlib.contextmanager
+def _quiet_exporter():
+    """Silence the exporter's progress chatter (pass logs, torchvision and deprecation notes)."""
+    names = ("torch.onnx", "torch.export", "onnx_ir", "onnxscript")
+    saved = [(logging.getLogger(n), logging.getLogger(n).level) for n in names]
+    try:
+        for logger, _ in saved:
+            logger.setLevel(logging.ERROR)
+        with warnings.catch_warnings(), contextlib.redirect_stdout(None):
+            warnings.simplefilter("ignore", FutureWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
+            yield
+    finally:
+        for logger, level in saved:
+            logger.setLevel(level)
+
+
+def onnx_model_bytes(net: Any, metadata: dict[str, Any]) -> bytes:
+    """Export ``net`` with the dynamo exporter, add metadata, check it fully; return the bytes."""
+    import json
+
+    import onnx
+    import torch
+
+    sample = torch.rand(2, NUM_SENSORS) * RANGE_MAX_M  # batch 2: torch.export specialises 0 and 1
+    with _quiet_exporter():
+        program = torch.onnx.export(
+            net.eval(),
+            (sample,),
+            dynamo=True,
+            opset_version=OPSET,
+            input_names=[ONNX_INPUT],
+            output_names=[ONNX_OUTPUT],
+            dynamic_shapes={ONNX_INPUT: {0: torch.export.Dim("batch")}},
+            verbose=False,
+        )
+    model = program.model_proto
+    model.ir_version = min(model.ir_version, IR_VERSION)
+    model.doc_string = "echodrive policy: ranges [m] (batch, 7) -> q_values (batch, 4)"
+    del model.metadata_props[:]
+    for key, value in metadata.items():
+        model.metadata_props.add(key=key, value=json.dumps(value))
+    onnx.checker.check_model(model, full_check=True)
+    return model.SerializeToString()
+
+
+def _file_entry(path: Path) -> dict[str, Any]:
+    data = path.read_bytes()
+    return {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def _resolve_formats(art: RunArtifacts, formats: tuple[str, ...] | None) -> tuple[str, ...]:
+    tabular = art.algo in TABULAR_ALGOS
+    if not formats:
+        return ("npz", "header") if tabular else ("onnx",)
+    for f in formats:
+        if f not in FORMATS:
+            raise ConfigError(f"unknown export format {f!r}: choose from {', '.join(FORMATS)}")
+        if tabular and f == "onnx":
+            raise ConfigError(
+                f"{art.run_dir}: a {art.algo} run is a Q-table; export npz or header, not onnx"
+            )
+        if not tabular and f in ("npz", "header"):
+            what = "a C header" if f == "header" else "an npz Q-table"
+            raise ConfigError(
+                f"{art.run_dir}: {what} needs a tabular run (q-learning or sarsa), "
+                f"but this run is {art.algo}; export onnx instead"
+            )
+    return tuple(dict.fromkeys(formats))
+
+
+def _scenario_matches(art: RunArtifacts) -> bool:
+    from echodrive.sim import get_scenario, scenario_hash
+
+    return scenario_hash(get_scenario(art.scenario)) == art.scenario_hash
+
+
+def _stage_onnx(art: RunArtifacts, stage: Path, metadata: dict, states: ParityStates) -> dict:
+    atomic_write_bytes(stage / ONNX_FILE, onnx_model_bytes(art.q_network, metadata))
+    with load_policy(stage / ONNX_FILE) as policy:
+        parity = onnx_parity(policy, art.q_network, states)
+    return {
+        "exporter": "torch.onnx.export(dynamo=True)",
+        "opset": OPSET,
+        "ir_version": IR_VERSION,
+        **parity,
+    }
+
+
+def _stage_table(
+    art: RunArtifacts, stage: Path, metadata: dict, states: ParityStates, header_q_values: bool
+) -> dict:
+    arrays = table_arrays(art.q_table, art.bin_edges, metadata)
+    atomic_write_bytes(stage / NPZ_FILE, table_npz_bytes(arrays))
+    text = cheader.render_c_header(
+        bin_edges_mm=arrays["bin_edges_mm"],
+        greedy_action=arrays["greedy_action"],
+        metadata=metadata,
+        q_fixed=arrays["q_fixed"] if header_q_values else None,
+        q_scale=float(arrays["q_scale"]),
+    )
+    atomic_write_bytes(stage / HEADER_FILE, text.encode())
+    compiler = cheader.find_c_compiler()
+    with load_policy(stage / NPZ_FILE) as policy, tempfile.TemporaryDirectory() as work:
+        exe, reason = None, None
+        if compiler is None:
+            reason = "no C compiler (cc, gcc or clang) on PATH"
+        else:
+            try:
+                exe = cheader.compile_lookup(stage / HEADER_FILE, work, compiler)
+            except subprocess.CalledProcessError as exc:
+                raise RuntimeError(
+                    f"generated {HEADER_FILE} does not compile: {exc.stderr.decode()[:2000]}"
+                ) from exc
+        parity = table_parity(art.q_table, art.bin_edges, policy, states, exe, reason)
+    return {"q_scale": float(arrays["q_scale"]), "c_compiler": compiler, **parity}
+
+
+def export_run(
+    run_dir: str | Path,
+    out_dir: str | Path,
+    *,
+    formats: tuple[str, ...] | None = None,
+    parity_count: int = PARITY_STATES,
+    seed: int = 0,
+    header_q_values: bool = False,
+) -> dict[str, Any]:
+    """Export ``run_dir`` into ``out_dir``; return the report also written as ``export_report.json``.
+
+    Raises:
+        ModelFormatError: the run folder is unreadable, or parity failed (then
+            only ``export_report.json`` is written, no policy file).
+        ConfigError: a format the run cannot produce (e.g. a header for MLP-SARSA).
+    """
+    art = load_run(run_dir)
+    formats = _resolve_formats(art, formats)
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder")
+    metadata = make_metadata(
+        algorithm=art.algo,
+        iterations=art.iterations_done,
+        seed=art.seed,
+        scenario=art.scenario,
+        scenario_hash=art.scenario_hash,
+    )
+    states = parity_states(art.scenario, parity_count, seed)
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=".export-", dir=out))
+    try:
+        if art.algo in TABULAR_ALGOS:
+            parity = _stage_table(art, stage, metadata, states, header_q_values)
+        else:
+            parity = _stage_onnx(art, stage, metadata, states)
+        files = {FORMAT_FILES[f]: _file_entry(stage / FORMAT_FILES[f]) for f in formats}
+        report = {
+            "format": REPORT_FORMAT,
+            "run_dir": str(art.run_dir),
+            "metadata": metadata,
+            "scenario_hash_matches_this_version": _scenario_matches(art),
+            "parity_seed": seed,
+            "files": files,
+            "parity": parity,
+            "passed": bool(parity["passed"]),
+        }
+        if report["passed"]:
+            for name in files:
+                os.replace(stage / name, out / name)
+        atomic_write_json(out / REPORT_FILE, report)
+        _fsync_dir(out)
+    except BaseException:
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    if not report["passed"]:
+        raise ModelFormatError(
+            f"{art.run_dir}: exported policy failed its parity check; no policy file was "
+            f"written, see {out / REPORT_FILE}"
+        )
+    return report
+
+
+def _fsync_dir(path: Path) -> None:
+    """Make the renames durable (a car may lose power right after an export)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

@@ -1,0 +1,92 @@
+"""``echodrive export RUN_DIR --out DIR``: write the car's policy files and their parity report.
+
+Only argparse and the stdlib load at module level; torch, onnx and the
+simulator load inside the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+FORMAT_CHOICES = ("onnx", "npz", "header")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``export`` subcommand."""
+    p = subparsers.add_parser(
+        "export",
+        help="export a run: MLP -> policy.onnx, Q-table -> qtable.npz + qtable.h",
+        description=(
+            "Export a trained run for the car. MLP-SARSA runs give policy.onnx; "
+            "Q-learning and SARSA runs give qtable.npz and the C header qtable.h. "
+            "Parity with the trained model is measured and written to export_report.json; "
+            "on failure no policy file is written."
+        ),
+    )
+    p.add_argument("run_dir", type=Path, help="run folder written by `echodrive train`")
+    p.add_argument("--out", required=True, type=Path, help="folder for the exported files")
+    p.add_argument(
+        "--format",
+        action="append",
+        choices=FORMAT_CHOICES,
+        dest="formats",
+        help="file to write (repeatable; default: onnx for MLP-SARSA, npz and header for tables)",
+    )
+    p.add_argument(
+        "--header-q-values",
+        action="store_true",
+        help="also put the int16 fixed-point Q-values in qtable.h (4x the greedy table's size)",
+    )
+    p.add_argument(
+        "--parity-states",
+        type=int,
+        default=100_000,
+        help="states in the parity check, half from rollouts (default 100000, the issue's minimum)",
+    )
+    p.add_argument("--parity-seed", type=int, default=0, help="seed of the parity states")
+    p.add_argument("--json", action="store_true", help="print the whole report as JSON")
+    p.set_defaults(func=cmd_export)
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """Run the export and print file sizes and parity figures."""
+    from echodrive.train.export import export_run
+
+    report = export_run(
+        args.run_dir,
+        args.out,
+        formats=tuple(args.formats or ()),
+        parity_count=args.parity_states,
+        seed=args.parity_seed,
+        header_q_values=args.header_q_values,
+    )
+    if args.json:
+        print(json.dumps(report, indent=2, sort_keys=True))
+        return 0
+    for name, entry in report["files"].items():
+        print(f"{args.out / name}: {entry['bytes']:,} bytes")
+    p = report["parity"]
+    if "max_abs_dq" in p:
+        print(
+            f"parity (ONNX vs torch, {p['states']:,} states): max |dQ| {p['max_abs_dq']:.3g} "
+            f"(limit {p['max_abs_dq_limit']:g}), greedy mismatches {p['greedy_mismatches']} "
+            f"({p['greedy_mismatches_not_near_tie']} not at a near-tie; "
+            f"{p['torch_near_ties']} near-ties in torch), "
+            f"act() vs batch mismatches {p['single_sample_mismatches']}/{p['single_sample_states']}"
+        )
+    else:
+        c = (
+            f"{p['c_mismatches']} of {p['c_states']:,} (mm states)"
+            if p["c_mismatches"] is not None
+            else f"skipped: {p['c_skipped']}"
+        )
+        print(
+            f"parity (float table vs npz, {p['states']:,} states): greedy mismatches "
+            f"{p['npz_mismatches']}; C lookup mismatches {c}; dequantised argmax differs on "
+            f"{p['dequantized_argmax_differs_rows']} of {p['table_rows']:,} rows "
+            f"({p['rows_all_tied']:,} rows all tied -> lowest action id)"
+        )
+    print(f"report: {args.out / 'export_report.json'} (passed: {report['passed']})")
+    return 0
