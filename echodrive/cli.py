@@ -20,14 +20,19 @@ from collections.abc import Sequence
 from echodrive import __version__
 from echodrive.errors import EchodriveError
 
-COMMAND_MODULES = (
-    "echodrive.sim.cli",
-    "echodrive.train.cli",
-    "echodrive.train.export_cli",
-    "echodrive.deploy.cli",
-    "echodrive.firmware_bridge.cli",
-    "echodrive.hil",
-)
+#: Which module registers each command. Only the module of the command being
+#: run is imported, so ``echodrive run`` on the car loads no simulator code.
+COMMANDS = {
+    "sim": "echodrive.sim.cli",
+    "train": "echodrive.train.cli",
+    "evaluate": "echodrive.train.cli",
+    "export": "echodrive.train.export_cli",
+    "run": "echodrive.deploy.cli",
+    "telemetry": "echodrive.deploy.cli",
+    "emulate": "echodrive.firmware_bridge.cli",
+    "hil": "echodrive.hil",
+    "quickstart": "echodrive.hil",
+}
 BENCH_MODULES = {
     "sim": "echodrive.sim.bench",
     "paper": "echodrive.train.bench",
@@ -46,7 +51,8 @@ def _optional_module(name: str):
         raise
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; with ``command`` given, only that command's module is imported."""
     parser = argparse.ArgumentParser(
         prog="echodrive",
         description="Train, export and run ultrasonic obstacle-avoidance policies.",
@@ -54,11 +60,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"echodrive {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
+    wanted = [COMMANDS[command]] if command in COMMANDS else list(dict.fromkeys(COMMANDS.values()))
+    for name in wanted:
         module = _optional_module(name)
         if module is not None:
             module.register(subparsers)
+    if command is None or command == "bench" or command not in COMMANDS:
+        _add_bench(subparsers)
+    return parser
 
+
+def _add_bench(subparsers) -> None:
     bench = subparsers.add_parser("bench", help="benchmarks that print JSON")
     bench_sub = bench.add_subparsers(dest="bench", metavar="BENCH")
     for bench_name, module_name in BENCH_MODULES.items():
@@ -68,11 +80,18 @@ def build_parser() -> argparse.ArgumentParser:
         sub = bench_sub.add_parser(bench_name, help=(module.__doc__ or "").strip().splitlines()[0])
         module.add_arguments(sub)
         sub.set_defaults(func=module.run)
-    return parser
+
+
+def _command_of(argv: Sequence[str]) -> str | None:
+    for arg in argv:
+        if not arg.startswith("-"):
+            return arg
+    return None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
     if getattr(args, "func", None) is None:
         parser.print_help()

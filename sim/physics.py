@@ -12,6 +12,7 @@ Units: metres, seconds, radians; headings counter-clockwise from +x.
 from __future__ import annotations
 
 import math
+import os
 
 import numba
 import numpy as np
@@ -22,6 +23,12 @@ from echodrive.sim.world import GRID_CELL_M, WorldGeometry, build_world
 from numba import prange
 
 from echodrive.layout import RANGE_MAX_M, sensor_angles_rad
+
+# OpenMP's spinning barriers collapse when the two cores are shared (training
+# threads, an emulator process): 8x slower measured here. The workqueue layer
+# degrades gracefully. Respect a user's explicit choice.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "workqueue"
 
 COLLISION_NONE, COLLISION_OBSTACLE, COLLISION_BORDER = 0, 1, 2
 AUTORESET_NEXT_STEP, AUTORESET_SAME_STEP, AUTORESET_DISABLED = 0, 1, 2
