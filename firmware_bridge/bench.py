@@ -49,8 +49,8 @@ _STATS_KEYS = (
 class Mutation(enum.IntEnum):
     """Ways the fuzzer damages a valid wire frame."""
 
-    BIT_FLIPS = 0  # 1..3 bits of data bytes (COBS copies them as is): always caught
-    FRAMING_BIT_FLIPS = 1  # 1..3 bits, at least one in a COBS code byte or the delimiter
+    BIT_FLIPS = 0  # 1..3 bits in data bytes, none made 0x00: always caught (CRC HD 4)
+    FRAMING_BIT_FLIPS = 1  # 1..3 bits that hit a COBS code byte or delimiter, or make a 0x00
     BURST = 2  # 2..16 adjacent bits scrambled inside the frame
     BYTE_SUBSTITUTION = 3  # 1..4 random bytes replaced by random values
     INSERT_DELETE = 4  # 1..3 bytes inserted or deleted
@@ -114,18 +114,23 @@ def framing_positions(frame: bytes) -> frozenset[int]:
 def _flip_bits(
     rng: random.Random, frame: bytes, framing: frozenset[int], in_framing: bool
 ) -> bytes:
-    """Flip 1..3 bits: only in data bytes, or at least one in a framing byte."""
-    data_bits = [b for b in range(len(frame) * 8) if (b >> 3) not in framing]
+    """Flip 1..3 bits of ``frame``, drawn until they are of the wanted kind.
+
+    Flips that miss the framing bytes and leave no byte 0x00 reach the CRC as
+    exactly those bit errors (COBS copies data bytes unchanged). The others
+    (``in_framing``) hit a code byte or the delimiter, or make a new 0x00, and
+    so move or split the frame.
+    """
     n_bits = rng.randint(1, 3)
-    if in_framing:
-        bits = [8 * rng.choice(tuple(framing)) + rng.randrange(8)]
-        bits += rng.sample([b for b in range(len(frame) * 8) if b != bits[0]], n_bits - 1)
-    else:
-        bits = rng.sample(data_bits, n_bits)
-    out = bytearray(frame)
-    for bit in bits:
-        out[bit >> 3] ^= 1 << (bit & 7)
-    return bytes(out)
+    while True:
+        out = bytearray(frame)
+        touched = set()
+        for bit in rng.sample(range(len(frame) * 8), n_bits):
+            out[bit >> 3] ^= 1 << (bit & 7)
+            touched.add(bit >> 3)
+        changes_framing = not framing.isdisjoint(touched) or not all(out[i] for i in touched)
+        if changes_framing == in_framing:
+            return bytes(out)
 
 
 def _burst(rng: random.Random, frame: bytes) -> bytearray:

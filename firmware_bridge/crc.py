@@ -1,31 +1,39 @@
-"""CRC-16/CCITT-FALSE, the frame check of the serial protocol.
+"""CRC-16/GENIBUS, the frame check of the serial protocol.
 
-Parameters as in the CRC RevEng catalogue, where this CRC is also listed as
-CRC-16/IBM-3740. Its Hamming distance is 4 for messages up to 32,751 bits,
-so every 1-, 2- and 3-bit error in a frame is detected, as is every burst of
-up to 16 bits; other random corruption passes with probability 2**-16.
+Parameters as in the CRC RevEng catalogue, which also lists this CRC as
+CRC-16/DARC, CRC-16/EPC and CRC-16/I-CODE: the CCITT polynomial 0x1021,
+MSB first, start 0xFFFF, final XOR 0xFFFF. The polynomial has Hamming
+distance 4 for messages up to 32,751 bits, so every 1-, 2- and 3-bit error
+in a frame is detected, as is every burst of up to 16 bits; other random
+corruption passes with probability 2**-16.
+
+Why not CRC-16/CCITT-FALSE (same, without the final XOR)? With no final XOR
+the CRC register is zero after a good frame, so a good frame followed by
+0x00 bytes still checks out. On our wire one flipped bit does exactly that:
+a delimiter 0x00 turned into 0x01 becomes a COBS code byte that appends a
+0x00 to the decoded frame. The fuzz of ``echodrive bench protocol`` found it;
+the final XOR makes that case fail the CRC every time.
 """
 
 from __future__ import annotations
 
 import binascii
 
-CRC_NAME = "CRC-16/CCITT-FALSE"
+CRC_NAME = "CRC-16/GENIBUS"
 CRC_WIDTH = 16  # [bits]
 CRC_POLY = 0x1021  # x^16 + x^12 + x^5 + 1, normal (MSB-first) form
 CRC_INIT = 0xFFFF
 CRC_REFIN = False
 CRC_REFOUT = False
-CRC_XOROUT = 0x0000
-CRC_CHECK = 0x29B1  # CRC of the nine ASCII bytes "123456789"
-#: CRC over a message followed by its own CRC sent high byte first.
-CRC_RESIDUE = 0x0000
+CRC_XOROUT = 0xFFFF
+CRC_CHECK = 0xD64E  # CRC of the nine ASCII bytes "123456789"
 
 
 def crc16(data: bytes) -> int:
-    """CRC-16/CCITT-FALSE of ``data``.
+    """CRC-16/GENIBUS of ``data``.
 
-    ``binascii.crc_hqx`` computes exactly this polynomial MSB-first with no
-    final XOR, table-driven in C; starting it at 0xFFFF gives CCITT-FALSE.
+    ``binascii.crc_hqx`` computes the 0x1021 polynomial MSB-first with no
+    final XOR, table-driven in C; started at 0xFFFF and XORed with 0xFFFF at
+    the end it gives GENIBUS.
     """
-    return binascii.crc_hqx(data, CRC_INIT)
+    return binascii.crc_hqx(data, CRC_INIT) ^ CRC_XOROUT

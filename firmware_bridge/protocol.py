@@ -5,8 +5,7 @@ A frame on the wire is ``COBS(header | payload | crc) 0x00``:
 * header: protocol version (uint8), message type (uint8, :class:`MsgType`) and
   an 8-bit sequence number that each sender counts per message type;
 * payload: the message's fields, little-endian, fixed length per type;
-* crc: CRC-16/CCITT-FALSE of header and payload, high byte first, so the CRC
-  of a whole good frame is zero.
+* crc: CRC-16/GENIBUS (``crc.py``) of header and payload, high byte first.
 
 ``docs/protocol.md`` has the byte tables; ``test_vectors.json`` has frames as
 hex with their fields. :func:`encode` refuses anything it cannot send exactly;
@@ -340,8 +339,6 @@ def _parse(encoded: bytes) -> Message | tuple[Reject, str]:
         return Reject.FRAMING, "not valid COBS"
     if len(frame) < HEADER_BYTES + CRC_BYTES:
         return Reject.FRAMING, f"{len(frame)} bytes is shorter than header and CRC"
-    # Compare with the received CRC instead of checking for a zero residue:
-    # the residue of a good frame stays zero when 0x00 bytes are appended.
     if crc16(frame[:-CRC_BYTES]) != (frame[-2] << 8 | frame[-1]):
         return Reject.CRC, "CRC mismatch"
     if frame[0] != PROTOCOL_VERSION:
