@@ -23,18 +23,23 @@ from __future__ import annotations
 
 import enum
 import functools
+import operator
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import can
 from echodrive.firmware_bridge.messages import (
+    MAX_RANGE_MM,
+    MIN_RANGE_MM,
+    NO_ECHO_MM,
     DeviceStatus,
     Heartbeat,
     Message,
     MotorCommand,
     MsgType,
     SensorFrame,
+    SensorStatus,
 )
 
 from echodrive.errors import ConfigError, ProtocolError
@@ -192,13 +197,32 @@ def _build_message(spec: _Spec, values: dict[str, int]) -> Message:
 def _check_value(spec: _Spec, signal: Any, value: object) -> int:
     """Return ``value`` as an int within the DBC range of ``signal`` or raise ProtocolError."""
     label = _signal_label(spec, signal.name)
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ProtocolError(f"{label} must be an integer, got {value!r}")
-    if not signal.minimum <= value <= signal.maximum:
+    try:
+        if isinstance(value, bool):
+            raise TypeError
+        number = operator.index(value)  # ints and numpy integers; not floats
+    except TypeError:
+        raise ProtocolError(f"{label} must be an integer, got {value!r}") from None
+    if not signal.minimum <= number <= signal.maximum:
         raise ProtocolError(
-            f"{label} = {value} is out of range {signal.minimum:g}..{signal.maximum:g}"
+            f"{label} = {number} is out of range {signal.minimum:g}..{signal.maximum:g}"
         )
-    return int(value)
+    return number
+
+
+def _sensor_problem(values: dict[str, int]) -> str | None:
+    """What a DBC range cannot say: a range is 20..4000 mm or NO_ECHO_MM, and the
+    NO_ECHO status bit comes with NO_ECHO_MM (the serial protocol's rules too)."""
+    for i in range(NUM_SENSORS):
+        range_mm, status = values[f"range{i}_mm"], values[f"status{i}"]
+        if range_mm != NO_ECHO_MM and not MIN_RANGE_MM <= range_mm <= MAX_RANGE_MM:
+            return (
+                f"SensorFrame.ranges_mm[{i}] = {range_mm} is outside "
+                f"{MIN_RANGE_MM}..{MAX_RANGE_MM} mm and not NO_ECHO_MM ({NO_ECHO_MM})"
+            )
+        if status & SensorStatus.NO_ECHO and range_mm != NO_ECHO_MM:
+            return f"SensorFrame.status[{i}] says NO_ECHO but ranges_mm[{i}] = {range_mm}"
+    return None
 
 
 class CanEncoder:
@@ -228,6 +252,10 @@ class CanEncoder:
                     if s.name not in _HEADER_SIGNALS
                 }
             )
+        if spec.cls is SensorFrame:
+            problem = _sensor_problem({k: v for p in payloads for k, v in p.items()})
+            if problem is not None:
+                raise ProtocolError(problem)
         frames = []
         for part, payload in zip(parts, payloads, strict=True):
             counter = (self._alive.get(part.frame_id, -1) + 1) % ALIVE_MODULO
@@ -254,7 +282,7 @@ class CanDecoderStats:
     incomplete_messages: int = 0  # multi-frame messages dropped for a missing/bad part
     seq_gaps: int = 0  # missing message seq numbers, per message type
     malformed_frames: int = 0  # wrong DLC, remote or FD frames on our IDs
-    out_of_range: int = 0  # CRC-valid frames with a value outside the DBC range
+    out_of_range: int = 0  # CRC-valid frames (or whole sweeps) with a value out of range
     unknown_ids: int = 0  # frames not addressed to this node, extended IDs (ignored)
 
     @property
@@ -364,6 +392,9 @@ class CanDecoder:
         if pending.next_part < len(spec.part_names):
             return None
         del self._pending[key]
+        if spec.cls is SensorFrame and _sensor_problem(pending.values) is not None:
+            self.stats.out_of_range += 1
+            return None
         last = self._last_seq.get(spec.msg_type)
         if last is not None and (seq - last) % 256 > 1:
             self.stats.seq_gaps += (seq - last) % 256 - 1

@@ -114,7 +114,10 @@ def _settle_option(url: str, options: dict[str, str]) -> float:
     return value
 
 
-def _parse_options(url: str, query: str, allowed: tuple[str, ...], where: str) -> dict[str, str]:
+def _parse_options(
+    url: str, query: str, allowed: tuple[str, ...], where: str, advice: dict[str, str] | None = None
+) -> dict[str, str]:
+    """Query options as a dict; ``advice`` explains why a known-but-wrong option is refused."""
     try:
         pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
     except ValueError:
@@ -125,12 +128,8 @@ def _parse_options(url: str, query: str, allowed: tuple[str, ...], where: str) -
     for key, value in pairs:
         if key in options:
             raise _bad(url, f"option {key!r} is given twice")
-        if key == "bitrate" and where == "can:socketcan":
-            raise _bad(
-                url,
-                "SocketCAN bit rates are set by the system: "
-                "sudo ip link set CHANNEL up type can bitrate 500000",
-            )
+        if advice and key in advice:
+            raise _bad(url, advice[key])
         if key not in allowed:
             known = ", ".join(allowed) if allowed else "none"
             raise _bad(url, f"unknown option {key!r} for {where} links (allowed: {known})")
@@ -171,7 +170,13 @@ def parse_link_url(url: str) -> LinkUrl:
         raise _bad(url, f"unknown CAN interface {iface_text!r} (use one of {known})") from None
     if not sep or not channel:
         raise _bad(url, f"missing the channel after can:{iface_text}:")
-    options = _parse_options(url, query, _OPTIONS[interface.value], f"can:{iface_text}")
+    advice = None
+    if interface is CanInterface.SOCKETCAN:
+        advice = {
+            "bitrate": "SocketCAN bit rates are set by the system, not the URL: "
+            f"sudo ip link set {channel} up type can bitrate 500000"
+        }
+    options = _parse_options(url, query, _OPTIONS[interface.value], f"can:{iface_text}", advice)
     baud = bitrate = None
     if interface is CanInterface.SLCAN:
         from echodrive.firmware_bridge.can_codec import DEFAULT_BITRATE

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import re
+
 import can
+import numpy as np
 import pytest
 from echodrive.firmware_bridge.can_codec import (
     ALIVE_MODULO,
@@ -26,6 +29,7 @@ from echodrive.firmware_bridge.messages import (
     MotorCommand,
     MsgType,
     SensorFrame,
+    SensorStatus,
 )
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -111,7 +115,10 @@ EXTREME_MESSAGES = [
     (SensorFrame((MIN_RANGE_MM,) * 7, (0,) * 7, 0, seq=0), Node.DEVICE),
     (
         SensorFrame(
-            (0, MIN_RANGE_MM, MAX_RANGE_MM, NO_ECHO_MM, 1, 2, 3), (0, 1, 2, 4, 8, 15, 255), 77, 9
+            (MIN_RANGE_MM, MAX_RANGE_MM, NO_ECHO_MM, 21, 3999, 1000, NO_ECHO_MM),
+            (0, 2, 1, 4, 8, 14, 15),
+            77,
+            9,
         ),
         Node.DEVICE,
     ),
@@ -121,7 +128,7 @@ EXTREME_MESSAGES = [
     (Heartbeat(0, seq=0), Node.HOST),
     (Heartbeat(U32_MAX, seq=255), Node.HOST),
     (Heartbeat(U32_MAX, seq=255), Node.DEVICE),
-    (DeviceStatus(0x0102, 0xFFFF, 2, 0xFFFF, 0xFFFF, U32_MAX, seq=255), Node.DEVICE),
+    (DeviceStatus(0x0102, 0x000F, 2, 0xFFFF, 0xFFFF, U32_MAX, seq=255), Node.DEVICE),
     (DeviceStatus(0, 0, 0, 0, 0, 0, seq=0), Node.DEVICE),
 ]
 
@@ -138,19 +145,23 @@ def test_every_message_round_trips_including_extremes(message, sender):
     )
 
 
+@st.composite
+def sensor_frames(draw) -> SensorFrame:
+    status = draw(st.lists(st.integers(0, 15), min_size=7, max_size=7))
+    ranges = [
+        NO_ECHO_MM
+        if s & SensorStatus.NO_ECHO
+        else draw(st.one_of(st.integers(MIN_RANGE_MM, MAX_RANGE_MM), st.just(NO_ECHO_MM)))
+        for s in status
+    ]
+    return SensorFrame(
+        tuple(ranges), tuple(status), draw(st.integers(0, U32_MAX)), draw(st.integers(0, 255))
+    )
+
+
 @settings(max_examples=60, deadline=None)
-@given(
-    ranges=st.lists(
-        st.one_of(st.integers(MIN_RANGE_MM, MAX_RANGE_MM), st.just(NO_ECHO_MM)),
-        min_size=7,
-        max_size=7,
-    ),
-    status=st.lists(st.integers(0, 255), min_size=7, max_size=7),
-    time_us=st.integers(0, U32_MAX),
-    seq=st.integers(0, 255),
-)
-def test_arbitrary_sensor_frames_round_trip(ranges, status, time_us, seq):
-    message = SensorFrame(tuple(ranges), tuple(status), time_us, seq)
+@given(sensor_frames())
+def test_arbitrary_sensor_frames_round_trip(message):
     assert roundtrip(message, Node.DEVICE)[0] == message
 
 
@@ -170,11 +181,24 @@ def test_no_echo_is_decoded_as_its_raw_value():
         (MotorCommand(0, 0, 0, 0, seq=-1), "MotorCommand.seq"),
         (Heartbeat(2**32), "Heartbeat.uptime_ms"),
         (Heartbeat(float("nan")), "Heartbeat.uptime_ms"),
+        (DeviceStatus(1, 0x10, 0, 0, 0, 0), "DeviceStatus.fault_flags"),
+        (DeviceStatus(1, 0, 3, 0, 0, 0), "DeviceStatus.watchdog"),
+        (SensorFrame((19,) + (100,) * 6, (0,) * 7, 0), r"SensorFrame.ranges_mm[0] = 19"),
+        (SensorFrame((100,) * 6 + (4001,), (0,) * 7, 0), r"SensorFrame.ranges_mm[6] = 4001"),
+        (SensorFrame((100,) * 7, (0,) * 6 + (16,), 0), r"SensorFrame.status[6] = 16"),
+        (SensorFrame((100,) * 7, (1,) + (0,) * 6, 0), r"SensorFrame.status[0] says NO_ECHO"),
     ],
 )
 def test_encoder_rejects_bad_fields_naming_them(message, field):
-    with pytest.raises(ProtocolError, match=field.replace(".", r"\.")):
-        CanEncoder(Node.HOST).encode(message)
+    sender = Node.HOST if isinstance(message, (MotorCommand, Heartbeat)) else Node.DEVICE
+    with pytest.raises(ProtocolError, match=re.escape(field)):
+        CanEncoder(sender).encode(message)
+
+
+def test_encoder_accepts_numpy_integers():
+    command = MotorCommand(np.int64(2), np.int16(300), np.int32(700), np.uint8(5))
+    decoded, _ = roundtrip(command, Node.HOST)
+    assert decoded == MotorCommand(2, 300, 700, 5)
 
 
 def test_encoder_names_the_bad_sensor_and_keeps_its_counters_on_error():
@@ -334,6 +358,17 @@ def test_out_of_range_values_with_a_valid_crc_are_dropped():
     )
     assert decoder.feed(frame) is None
     assert decoder.stats.out_of_range == 1
+
+
+def test_a_sweep_with_an_impossible_range_is_dropped_whole():
+    host = CanDecoder(Node.HOST)
+    frames = CanEncoder(Node.DEVICE).encode(sweep(0))
+    frames[0] = _raw_frame(
+        "SensorRanges1",
+        {"alive_counter": 0, "seq": 0, "range0_mm": 5, "range1_mm": 1001, "status0": 0},
+    )
+    assert feed_all(host, frames) == []
+    assert host.stats.out_of_range == 1 and host.stats.crc_errors == 0
 
 
 def test_malformed_and_foreign_frames_are_counted_not_decoded():
