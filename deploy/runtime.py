@@ -48,9 +48,12 @@ log = logging.getLogger(__name__)
 POLL_S = 0.05  # [s] longest single recv wait, so stop requests are seen promptly
 LATENCY_BIN_US = 1  # [us] resolution of the whole-run latency histogram
 LATENCY_MAX_US = 100_000  # [us] latencies above this land in the last bin
-#: Status bits that make a reading unusable: the policy must not act on them.
-FAULT_BITS = int(SensorStatus.STUCK | SensorStatus.TIMEOUT | SensorStatus.STALE)
-KNOWN_BITS = FAULT_BITS | int(SensorStatus.NO_ECHO)
+_NO_ECHO_BIT = int(SensorStatus.NO_ECHO)  # plain ints: IntFlag arithmetic is slow
+#: Every valid reading [mm] -> metres, as the simulator computes them (then
+#: stored as float32); the no-echo value -> NO_ECHO_M. A dict lookup is both
+#: the range check and the conversion, the cheapest per-cycle path.
+_MM_TO_M: dict[int, float] = {mm: mm / 1000.0 for mm in range(MIN_RANGE_MM, MAX_RANGE_MM + 1)}
+_MM_TO_M[NO_ECHO_MM] = NO_ECHO_M
 
 
 class FrameFault(enum.IntEnum):
@@ -67,24 +70,24 @@ def frame_ranges_m(frame: SensorFrame, out: np.ndarray) -> FrameFault | None:
 
     The conversion is exactly the simulator's: ``float32(mm / 1000.0)``, and
     NO_ECHO_MM -> ``NO_ECHO_M``, so a policy sees bit-identical inputs on the
-    car and in simulation. Returns the fault, or None for a valid frame
-    (``out`` is only meaningful then).
+    car and in simulation. Only the NO_ECHO status bit (with the no-echo
+    value) is acceptable: STUCK, TIMEOUT, STALE or unknown bits mean a broken
+    sensor the policy must not drive on. Returns the fault, or None for a
+    valid frame (``out`` is only meaningful then).
     """
-    if len(frame.ranges_mm) != NUM_SENSORS or len(frame.status) != NUM_SENSORS:
+    ranges, status = frame.ranges_mm, frame.status
+    if len(ranges) != NUM_SENSORS or len(status) != NUM_SENSORS:
         return FrameFault.COUNT
-    values = []
-    for mm, status in zip(frame.ranges_mm, frame.status, strict=True):
-        if status & ~KNOWN_BITS or status & FAULT_BITS:
-            return FrameFault.STATUS
-        if mm == NO_ECHO_MM:
-            values.append(NO_ECHO_M)
-        elif status & SensorStatus.NO_ECHO:
-            return FrameFault.NO_ECHO_MISMATCH
-        elif MIN_RANGE_MM <= mm <= MAX_RANGE_MM:
-            values.append(mm / 1000.0)
-        else:
-            return FrameFault.RANGE
-    out[:] = values  # float64 -> float32 rounds exactly like np.float32(mm / 1000.0)
+    if any(status):
+        for mm, bits in zip(ranges, status, strict=True):
+            if bits & ~_NO_ECHO_BIT:
+                return FrameFault.STATUS
+            if bits and mm != NO_ECHO_MM:
+                return FrameFault.NO_ECHO_MISMATCH
+    try:
+        out[:] = [_MM_TO_M[mm] for mm in ranges]  # float64 -> float32 rounds as np.float32()
+    except KeyError:
+        return FrameFault.RANGE
     return None
 
 
@@ -195,6 +198,7 @@ class ControlLoop:
         self._answer_seq = 0  # seq of the last valid frame, answered by STOPs
         self._last_valid_s: float | None = None  # None until the first valid frame
         self._trip: WatchdogTrip | None = None
+        self._last_status = None  # the last DEVICE_STATUS of a closed link
         self._next_stop_s = 0.0  # [s] when a tripped watchdog re-sends STOP
         self._backoff_s = self._timing.reconnect_backoff_initial_s
         self._next_attempt_s = 0.0
@@ -381,6 +385,7 @@ class ControlLoop:
         """Close the link (idempotent) and add its counters to the run's totals."""
         link, self._link = self._link, None
         self._last_seq = None  # a re-opened device may restart its sequence
+        self._last_status = getattr(link, "last_status", None) or self._last_status
         totals = self.stats.link_counters
         for name, value in link_counters(link).items():
             totals[name] = totals.get(name, 0) + value
@@ -476,7 +481,7 @@ class ControlLoop:
         trips = [*s.watchdog_trips, *([self._trip] if self._trip is not None else [])]
         duration_s = self.now_s()
         counters = self._counters()
-        status = getattr(self._link, "last_status", None)
+        status = getattr(self._link, "last_status", None) or self._last_status
         return {
             "stop_reason": reason.name.lower(),
             "error": error,
