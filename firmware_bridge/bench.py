@@ -293,14 +293,19 @@ def run_fuzz(n_inputs: int, seed: int, workers: int) -> dict[str, Any]:
     return _merge(results)
 
 
-def _median_rate(count: int, work: Callable[[], object], repeats: int = 3) -> float:
-    """Median of ``repeats`` timings of ``work``, as ``count`` items per second."""
-    times = []
+def _median_rates(count: int, work: Callable[[], object], repeats: int = 3) -> tuple[float, float]:
+    """``count`` items per wall-clock second and per CPU second, medians of ``repeats`` runs.
+
+    The CPU rate is what the code costs; the wall rate also shows how busy the
+    machine was (the cores here are shared), so both are reported.
+    """
+    wall, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start_wall, start_cpu = time.perf_counter(), time.process_time()
         work()
-        times.append(time.perf_counter() - start)
-    return count / statistics.median(times)
+        wall.append(time.perf_counter() - start_wall)
+        cpu.append(time.process_time() - start_cpu)
+    return count / statistics.median(wall), count / statistics.median(cpu)
 
 
 def measure_codec(n_frames: int, seed: int) -> dict[str, float]:
@@ -327,11 +332,16 @@ def measure_codec(n_frames: int, seed: int) -> dict[str, float]:
 
         return work
 
-    return {
-        "encode_frames_per_s": _median_rate(n_frames, lambda: [encode(msg) for msg in msgs]),
-        "decode_frames_per_s": _median_rate(n_frames, decode_in(4096)),
-        "decode_frames_per_s_32b_reads": _median_rate(n_frames, decode_in(32)),
-    }
+    rates = {}
+    for name, work in (
+        ("encode", lambda: [encode(msg) for msg in msgs]),
+        ("decode", decode_in(4096)),
+        ("decode_32b_reads", decode_in(32)),
+    ):
+        rates[f"{name}_frames_per_s"], rates[f"{name}_frames_per_cpu_s"] = _median_rates(
+            n_frames, work
+        )
+    return rates
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -371,6 +381,7 @@ def run(args: argparse.Namespace) -> int:
             )
     started = time.perf_counter()
     result: dict[str, Any] = {
+        "load_avg_1min_at_start": round(os.getloadavg()[0], 2),
         "crc": protocol.CRC_NAME,
         "max_frame_bytes": protocol.MAX_FRAME_BYTES,
         "sensor_frame_bytes": protocol.SENSOR_FRAME_BYTES,
