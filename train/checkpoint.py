@@ -37,6 +37,8 @@ from echodrive.layout import Action
 if TYPE_CHECKING:
     from echodrive.train.networks import QNetwork
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 RUN_FORMAT = "echodrive-run"
 RUN_FORMAT_VERSION = 1
 CHECKPOINT_FORMAT = "echodrive-checkpoint"
@@ -68,6 +70,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp's 0600 would hide runs from other users
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

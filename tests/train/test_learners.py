@@ -1,0 +1,187 @@
+"""TD targets on hand-made transitions: SARSA bootstraps from a', Q-learning from max."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from echodrive.deploy.discretize import DEFAULT_BIN_EDGES_M, num_states, state_index
+from echodrive.train.config import (
+    EpsilonSchedule,
+    MlpHyperparameters,
+    TabularHyperparameters,
+    default_hyperparameters,
+)
+from echodrive.train.learner import Transition, epsilon_greedy
+from echodrive.train.mlp_sarsa import MlpSarsaLearner, ReplayBuffer
+from echodrive.train.tabular import TabularLearner, td_targets
+
+from echodrive.layout import NO_ECHO_M, RANGE_MIN_M, Action
+
+
+def _one(s: int, a: int, r: float, s2: int, a2: int, term: bool) -> Transition:
+    return Transition(
+        np.array([s]),
+        np.array([a]),
+        np.array([r]),
+        np.array([s2]),
+        np.array([a2]),
+        np.array([term]),
+    )
+
+
+@pytest.fixture
+def table() -> np.ndarray:
+    q = np.zeros((3, 4))
+    q[1] = [10.0, 2.0, -4.0, 7.0]  # s' = 1: max is FORWARD (10), a' = RIGHT is 7
+    return q
+
+
+def test_sarsa_target_uses_the_next_action_taken(table):
+    t = _one(0, Action.LEFT, 5.0, 1, Action.RIGHT, False)
+    assert td_targets(table, t, 0.9, on_policy=True)[0] == pytest.approx(5.0 + 0.9 * 7.0)
+
+
+def test_q_learning_target_uses_the_max_over_next_actions(table):
+    t = _one(0, Action.LEFT, 5.0, 1, Action.RIGHT, False)
+    assert td_targets(table, t, 0.9, on_policy=False)[0] == pytest.approx(5.0 + 0.9 * 10.0)
+
+
+def test_no_bootstrap_after_a_crash(table):
+    t = _one(0, Action.FORWARD, -500.0, 1, Action.RIGHT, True)
+    for on_policy in (True, False):
+        assert td_targets(table, t, 0.9, on_policy=on_policy)[0] == -500.0
+
+
+def test_tabular_update_moves_by_the_learning_rate():
+    learner = TabularLearner("sarsa", TabularHyperparameters())
+    learner.q_table[7] = [0.0, 0.0, 0.0, 20.0]
+    learner.update(_one(3, Action.STOP, 5.0, 7, Action.RIGHT, False))
+    assert learner.q_table[3, Action.STOP] == pytest.approx(0.1 * (5.0 + 0.9 * 20.0))
+    q = TabularLearner("q-learning", TabularHyperparameters())
+    q.q_table[7] = [30.0, 0.0, 0.0, 20.0]
+    q.update(_one(3, Action.STOP, 5.0, 7, Action.RIGHT, False))
+    assert q.q_table[3, Action.STOP] == pytest.approx(0.1 * (5.0 + 0.9 * 30.0))
+
+
+def test_duplicate_state_actions_in_a_batch_equal_sequential_updates():
+    learner = TabularLearner("sarsa", TabularHyperparameters())
+    n = 32  # every row hits (s=3, STOP) with the same terminal target
+    t = Transition(
+        np.full(n, 3),
+        np.full(n, 1),
+        np.full(n, -500.0),
+        np.full(n, 7),
+        np.zeros(n, int),
+        np.ones(n, bool),
+    )
+    learner.update(t)
+    expected = 0.0
+    for _ in range(n):
+        expected += 0.1 * (-500.0 - expected)
+    assert learner.q_table[3, 1] == pytest.approx(expected)
+    assert learner.q_table[3, 1] >= -500.0  # np.add.at would have gone to -1600
+
+
+def test_greedy_ties_go_to_the_lowest_action_id():
+    learner = TabularLearner("q-learning", TabularHyperparameters())
+    learner.q_table[5] = [1.0, 3.0, 3.0, 3.0]
+    assert learner.greedy(np.array([5, 0])).tolist() == [Action.STOP, Action.FORWARD]
+
+
+def test_discretisation_edges_and_state_count():
+    edges = np.asarray(DEFAULT_BIN_EDGES_M, dtype=np.float32)
+    assert num_states(edges) == 4**7 == 16_384
+    learner = TabularLearner("sarsa", TabularHyperparameters())
+    assert learner.q_table.shape == (16_384, 4)
+    # A reading exactly on an edge falls in the upper bin; sensor 0 is the lowest digit.
+    ranges = np.full((5, 7), RANGE_MIN_M, dtype=np.float32)
+    ranges[1, 0] = 0.5
+    ranges[2, 0] = np.nextafter(np.float32(0.5), np.float32(0))
+    ranges[3, 6] = NO_ECHO_M
+    ranges[4] = NO_ECHO_M
+    assert learner.features(ranges).tolist() == [0, 1, 0, 3 * 4**6, 4**7 - 1]
+    custom = TabularLearner("sarsa", TabularHyperparameters(bin_edges_m=(0.3, 0.8)))
+    assert custom.q_table.shape == (3**7, 4)
+    assert custom.features(ranges[4:]).tolist() == state_index(ranges[4:], [0.3, 0.8]).tolist()
+
+
+def test_epsilon_schedule_decays_linearly_then_holds():
+    sched = EpsilonSchedule(start=0.5, end=0.1, decay_episodes=100)
+    assert sched.value(0) == 0.5
+    assert sched.value(50) == pytest.approx(0.3)
+    assert sched.value(100) == pytest.approx(0.1)
+    assert sched.value(10_000) == pytest.approx(0.1)
+
+
+def test_epsilon_greedy_explores_at_the_given_rate():
+    rng = np.random.default_rng(0)
+    greedy = np.zeros(20_000, dtype=np.int64)
+    assert (epsilon_greedy(greedy, 0.0, rng) == 0).all()
+    acts = epsilon_greedy(greedy, 0.4, rng)
+    assert np.mean(acts != 0) == pytest.approx(0.4 * 3 / 4, abs=0.02)
+
+
+def test_paper_preset_is_table2_literally():
+    hp = default_hyperparameters("mlp-sarsa", "paper")
+    assert (hp.learning_rate, hp.discount, hp.hidden, hp.batch_size, hp.buffer_size) == (
+        0.9,
+        0.1,
+        256,
+        64,
+        10_000,
+    )
+    tab = default_hyperparameters("sarsa", "paper")
+    assert (tab.learning_rate, tab.discount) == (0.1, 0.9)
+
+
+def _mlp(**kw) -> MlpSarsaLearner:
+    return MlpSarsaLearner(MlpHyperparameters(**kw), np.random.default_rng(0), seed=0)
+
+
+def test_mlp_sarsa_target_uses_a_prime_not_the_max():
+    learner = _mlp()
+    s2 = np.random.default_rng(1).uniform(0.1, 4.0, size=(8, 7)).astype(np.float32)
+    with torch.no_grad():
+        q_next = learner.target_net(torch.from_numpy(s2)).numpy()
+    a2 = q_next.argmin(axis=1)  # deliberately not the greedy action
+    batch = Transition(
+        s2, np.zeros(8, np.int64), np.full(8, 5.0, np.float32), s2, a2, np.zeros(8, bool)
+    )
+    target = learner.td_targets(batch).numpy()
+    np.testing.assert_allclose(target, 5.0 + 0.9 * q_next[np.arange(8), a2], rtol=1e-6)
+    assert not np.allclose(target, 5.0 + 0.9 * q_next.max(axis=1))
+    crashed = Transition(s2, batch.actions, batch.rewards, s2, a2, np.ones(8, bool))
+    np.testing.assert_allclose(learner.td_targets(crashed).numpy(), 5.0)
+
+
+def test_mlp_gradient_steps_reduce_the_loss_on_a_fixed_batch():
+    learner = _mlp(learning_starts=0)
+    rng = np.random.default_rng(2)
+    s = rng.uniform(0.1, 4.0, size=(64, 7)).astype(np.float32)
+    batch = Transition(
+        s,
+        rng.integers(0, 4, 64),
+        np.where(s[:, 3] < 1.0, -500.0, 5.0).astype(np.float32),
+        s,
+        rng.integers(0, 4, 64),
+        s[:, 3] < 1.0,
+    )
+    first = learner.gradient_step(batch)
+    for _ in range(200):
+        last = learner.gradient_step(batch)
+    assert last < 0.2 * first
+
+
+def test_replay_buffer_wraps_and_round_trips():
+    buf = ReplayBuffer(5)
+    for k in range(3):
+        obs = np.full((2, 7), k, np.float32)
+        buf.add(
+            Transition(obs, np.array([k, k]), np.zeros(2), obs, np.zeros(2, int), np.zeros(2, bool))
+        )
+    assert buf.size == 5 and buf.pos == 1
+    assert sorted(buf.actions.tolist()) == [0, 1, 1, 2, 2]
+    other = ReplayBuffer(5)
+    other.load_state_dict(buf.state_dict())
+    assert other.pos == 1 and np.array_equal(other.obs, buf.obs)

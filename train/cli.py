@@ -1,0 +1,211 @@
+"""``echodrive train`` and ``echodrive evaluate``.
+
+Only argparse and the stdlib are imported at module level; the learners,
+torch and the simulator load inside the command functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``train`` and ``evaluate`` subcommands."""
+    p = subparsers.add_parser("train", help="train Q-learning, SARSA or MLP-SARSA")
+    p.add_argument("--algo", help="q-learning, sarsa or mlp-sarsa (required for a new run)")
+    p.add_argument("--iterations", type=int, help="episodes to train (paper: 17500)")
+    p.add_argument("--seed", type=int, help="training seed (default 0)")
+    p.add_argument("--out", required=True, type=Path, help="run folder to create (or resume)")
+    p.add_argument("--preset", choices=("default", "paper"), help="hyperparameter preset")
+    p.add_argument("--scenario", help="scenario name (default urban)")
+    p.add_argument("--max-steps", type=int, help="episode step limit (default 1000)")
+    p.add_argument("--num-envs", type=int, help="parallel episodes (default per algorithm)")
+    p.add_argument("--checkpoint-every", type=int, default=500, help="episodes between checkpoints")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=cmd_train)
+
+    e = subparsers.add_parser("evaluate", help="greedy evaluation on held-out seeds")
+    e.add_argument("target", nargs="?", help="run folder, or an exported .onnx/.npz model")
+    e.add_argument("--policy", help="evaluate a baseline instead: rule, random or forward")
+    e.add_argument("--seeds", default="10000-10019", help="seeds A-B (inclusive) or A,B,C")
+    e.add_argument("--scenario", help="scenario (default: the run's, else urban)")
+    e.add_argument("--no-free-drive", action="store_true", help="skip the 20 km drives")
+    e.add_argument("--json", action="store_true", help="print one JSON object")
+    e.set_defaults(func=cmd_evaluate)
+
+
+def _new_config(args: argparse.Namespace) -> dict[str, Any]:
+    """Validate the arguments of a new run and build its config (nothing is written)."""
+    import dataclasses
+
+    from echodrive.sim import get_scenario, scenario_hash
+    from echodrive.train.checkpoint import make_config
+    from echodrive.train.config import (
+        DEFAULT_MAX_STEPS,
+        check_algo,
+        default_hyperparameters,
+        hyperparameters_to_json,
+    )
+
+    from echodrive.errors import ConfigError
+
+    if args.algo is None:
+        raise ConfigError("--algo is required for a new run (q-learning, sarsa or mlp-sarsa)")
+    check_algo(args.algo)
+    if args.iterations is None or args.iterations <= 0:
+        raise ConfigError(f"--iterations must be a positive integer, got {args.iterations}")
+    seed = 0 if args.seed is None else args.seed
+    if seed < 0:
+        raise ConfigError(f"--seed must be >= 0, got {seed}")
+    max_steps = DEFAULT_MAX_STEPS if args.max_steps is None else args.max_steps
+    if max_steps <= 0:
+        raise ConfigError(f"--max-steps must be positive, got {max_steps}")
+    scenario = args.scenario or "urban"
+    scen_hash = scenario_hash(get_scenario(scenario))
+    hp = default_hyperparameters(args.algo, args.preset or "default")
+    if args.num_envs is not None:
+        hp = dataclasses.replace(hp, num_envs=args.num_envs)
+    hp.validate()
+    return make_config(
+        algo=args.algo,
+        scenario=scenario,
+        scenario_hash=scen_hash,
+        seed=seed,
+        iterations=args.iterations,
+        max_steps=max_steps,
+        preset=args.preset or "default",
+        hyperparameters=hyperparameters_to_json(hp),
+    )
+
+
+def _resume_config(args: argparse.Namespace) -> tuple[dict[str, Any], bool]:
+    """Read the run's config, check the arguments agree; returns (config, changed)."""
+    from echodrive.sim import get_scenario, scenario_hash
+    from echodrive.train.checkpoint import CONFIG_FILE, load_checkpoint, read_config
+
+    from echodrive.errors import ConfigError, ModelFormatError
+
+    config = read_config(args.out)
+    path = args.out / CONFIG_FILE
+    for flag, key in (
+        ("algo", "algo"),
+        ("seed", "seed"),
+        ("scenario", "scenario"),
+        ("preset", "preset"),
+        ("max_steps", "max_steps"),
+    ):
+        given = getattr(args, flag)
+        if given is not None and given != config.get(key):
+            raise ConfigError(
+                f"--{flag.replace('_', '-')} {given!r} differs from {path}: "
+                f"{key} = {config.get(key)!r}"
+            )
+    if args.num_envs is not None and args.num_envs != config["hyperparameters"]["num_envs"]:
+        raise ConfigError(f"--num-envs differs from {path}")
+    current = scenario_hash(get_scenario(config["scenario"]))
+    if current != config["scenario_hash"]:
+        raise ModelFormatError(
+            f"{path}: scenario {config['scenario']!r} has changed since this run was started "
+            f"(hash {config['scenario_hash'][:12]} vs now {current[:12]}); start a new run"
+        )
+    ckpt = load_checkpoint(args.out, config)
+    changed = False
+    if args.iterations is not None and args.iterations != config["iterations"]:
+        if args.iterations < ckpt.iterations_done:
+            raise ConfigError(
+                f"--iterations {args.iterations} is below the "
+                f"{ckpt.iterations_done} already done in {args.out}"
+            )
+        config = {**config, "iterations": args.iterations}
+        changed = True
+    return config, changed
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train a new run, or ``--resume`` one; Ctrl-C saves a checkpoint and exits 0."""
+    from echodrive.train.checkpoint import CONFIG_FILE, atomic_write_json
+    from echodrive.train.loop import train_run
+
+    from echodrive.errors import ConfigError
+
+    if args.checkpoint_every <= 0:
+        raise ConfigError(f"--checkpoint-every must be positive, got {args.checkpoint_every}")
+    out: Path = args.out
+    if args.resume:
+        config, changed = _resume_config(args)
+    else:
+        if out.exists() and (not out.is_dir() or any(out.iterdir())):
+            raise ConfigError(
+                f"{out}: already exists and is not empty; use --resume to "
+                "continue it or choose a new --out"
+            )
+        config, changed = _new_config(args), True
+        out.mkdir(parents=True, exist_ok=True)
+    if changed:
+        atomic_write_json(out / CONFIG_FILE, config)
+
+    stop = {"flag": False}
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        stop["flag"] = True
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        summary = train_run(
+            out,
+            config,
+            resume=args.resume,
+            checkpoint_every=args.checkpoint_every,
+            progress=not args.no_progress,
+            should_stop=lambda: stop["flag"],
+        )
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        state = "interrupted, resume with --resume" if summary["interrupted"] else "done"
+        print(
+            f"{summary['algo']}: {summary['iterations_done']}/{summary['iterations']} iterations "
+            f"({state}), F1 {summary['f1']:.4f} (last {summary['window']}: "
+            f"{summary['f1_window']:.4f}), TP {summary['tp']} FP {summary['fp']} "
+            f"FN {summary['fn']}, {summary['wall_s']:.1f} s -> {out}"
+        )
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """Evaluate a run, an exported model or a baseline on held-out seeds."""
+    from echodrive.train.evaluate import evaluate_policy, parse_seeds, resolve_policy
+
+    seeds = parse_seeds(args.seeds)
+    policy = resolve_policy(args.target, args.policy)
+    scenario = args.scenario or policy.scenario or "urban"
+    result = evaluate_policy(policy, seeds, scenario, free_drive=not args.no_free_drive)
+    if policy.scenario_hash and policy.scenario_hash != result["scenario_hash"]:
+        print(
+            f"echodrive: warning: {policy.source} was trained on a different version of "
+            f"scenario {scenario!r}",
+            file=sys.stderr,
+        )
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    line = (
+        f"{result['policy']} on {len(seeds)} seeds ({args.seeds}): F1 {result['f1']:.4f} "
+        f"(TP {result['tp']} FP {result['fp']} FN {result['fn']}), "
+        f"{result['km_driven']:.2f} km"
+    )
+    if result["collisions_per_km"] is not None:
+        line += f", {result['collisions_per_km']:.3f} collisions/km"
+    if "collision_free_km_median" in result:
+        line += f", median collision-free distance {result['collision_free_km_median']:.2f} km"
+    print(line)
+    return 0

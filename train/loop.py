@@ -1,0 +1,272 @@
+"""The one training loop every learner shares: batched episodes, F1 bookkeeping, checkpoints.
+
+One iteration is one finished episode (paper, Algorithm 1's outer loop), so
+the loop runs ``num_envs`` episodes side by side on ``UrbanVectorEnv`` and
+stops when ``iterations`` of them have finished, counting them in finishing
+order (rows finishing in the same step in env order). Episodes still running
+at a checkpoint are not counted; ``--resume`` starts fresh episodes, so a run
+killed at any instant loses at most the episodes since its last checkpoint.
+
+Training episodes use env seeds from ``TRAIN_SEED_BASE`` upwards, so
+evaluation seeds below it (e.g. the default 10000-10019) are never trained on.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from echodrive.train.checkpoint import (
+    METRICS_FILE,
+    SUMMARY_FILE,
+    atomic_write_json,
+    load_checkpoint,
+)
+from echodrive.train.config import TABULAR_ALGOS, hyperparameters_from_json
+from echodrive.train.learner import Learner, Transition, epsilon_greedy
+from echodrive.train.metrics import (
+    EpisodeRecord,
+    F1Tracker,
+    append_metrics,
+    outcome_of,
+    truncate_metrics,
+)
+
+TRAIN_SEED_BASE = 1_000_000
+DEFAULT_CHECKPOINT_EVERY = 500  # [episodes]
+WINDOW_NOTE = (
+    "f1 is cumulative over all training episodes (the issue's definition); the paper's Table 1 "
+    "is not internally cumulative, so f1_window (last `window` episodes) is reported beside it"
+)
+
+
+def train_reset_seed(seed: int, episodes_done: int) -> int:
+    """Env seed of the first of ``num_envs`` episodes after ``episodes_done`` (>= 1,000,000)."""
+    return TRAIN_SEED_BASE * (1 + seed) + episodes_done
+
+
+def make_learner(algo: str, hp: Any, rng: np.random.Generator, seed: int) -> Learner:
+    """The learner of ``algo``; torch is imported only for MLP-SARSA."""
+    if algo in TABULAR_ALGOS:
+        from echodrive.train.tabular import TabularLearner
+
+        return TabularLearner(algo, hp)
+    from echodrive.train.mlp_sarsa import MlpSarsaLearner
+
+    return MlpSarsaLearner(hp, rng, seed)
+
+
+class _Run:
+    """Mutable bookkeeping of one training process (tracker, timers, pending rows)."""
+
+    def __init__(self, tracker: F1Tracker, wall_s: float, env_steps: int) -> None:
+        self.tracker = tracker
+        self.wall_offset_s = wall_s
+        self.started = time.monotonic()
+        self.env_steps = env_steps
+        self.pending: list[EpisodeRecord] = []
+        self.loss_sum = 0.0
+        self.loss_n = 0
+
+    def wall_s(self) -> float:
+        return self.wall_offset_s + time.monotonic() - self.started
+
+    def state(self, rng: np.random.Generator) -> dict[str, Any]:
+        return {
+            "tracker": self.tracker.state_dict(),
+            "rng": rng.bit_generator.state,
+            "wall_s": self.wall_s(),
+            "env_steps": self.env_steps,
+        }
+
+
+def _record_finished(
+    run: _Run, rows: np.ndarray, info: dict, ep_return: np.ndarray, epsilon: float, budget: int
+) -> int:
+    """Count the episodes of ``rows`` that finished this step; returns how many were counted."""
+    loss = run.loss_sum / run.loss_n if run.loss_n else None
+    counted = 0
+    for i in rows:
+        if run.tracker.episodes >= budget:
+            break
+        outcome = outcome_of(info["collision_code"][i])
+        run.tracker.record(outcome)
+        tp, fp, fn = run.tracker.counts
+        run.pending.append(
+            EpisodeRecord(
+                episode=run.tracker.episodes,
+                outcome=outcome,
+                tp=tp,
+                fp=fp,
+                fn=fn,
+                f1=run.tracker.f1(),
+                f1_window=run.tracker.f1_window(),
+                steps=int(info["episode_step"][i]),
+                distance_m=float(info["distance_m"][i]),
+                episode_return=float(ep_return[i]),
+                epsilon=epsilon,
+                loss=loss,
+                wall_s=run.wall_s(),
+            )
+        )
+        counted += 1
+    if counted and run.loss_n:
+        run.loss_sum, run.loss_n = 0.0, 0
+    return counted
+
+
+def _save(run_dir: Path, config: dict, learner: Learner, run: _Run, rng) -> None:
+    """Append pending metrics rows first, then atomically replace the checkpoint.
+
+    That order keeps ``metrics.csv`` at least as long as the checkpoint says,
+    so ``--resume`` only ever trims it.
+    """
+    append_metrics(run_dir / METRICS_FILE, run.pending)
+    run.pending.clear()
+    learner.save(run_dir, config, run.tracker.episodes, run.state(rng))
+
+
+def summarize(config: dict, run: _Run, *, interrupted: bool) -> dict[str, Any]:
+    """The ``summary.json`` object: Table 1's figures, totals and speed."""
+    t = run.tracker
+    wall = run.wall_s()
+    return {
+        "algo": config["algo"],
+        "scenario": config["scenario"],
+        "scenario_hash": config["scenario_hash"],
+        "seed": config["seed"],
+        "iterations": config["iterations"],
+        "iterations_done": t.episodes,
+        "complete": t.episodes >= config["iterations"],
+        "interrupted": interrupted,
+        "tp": t.counts[0],
+        "fp": t.counts[1],
+        "fn": t.counts[2],
+        "f1": t.f1(),
+        "f1_window": t.f1_window(),
+        "window": t.window,
+        "f1_at": {str(n): f for n, f in t.f1_at().items()},
+        "tp_fp_fn_at": {str(n): list(c) for n, c in sorted(t.snapshots.items())},
+        "env_steps": run.env_steps,
+        "wall_s": wall,
+        "episodes_per_s": t.episodes / wall if wall > 0 else 0.0,
+        "env_steps_per_s": run.env_steps / wall if wall > 0 else 0.0,
+        "note": WINDOW_NOTE,
+    }
+
+
+def train_run(
+    run_dir: str | Path,
+    config: dict[str, Any],
+    *,
+    resume: bool = False,
+    checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY,
+    progress: bool = True,
+    should_stop: Callable[[], bool] = lambda: False,
+) -> dict[str, Any]:
+    """Train (or resume) the run in ``run_dir`` described by ``config``; returns the summary."""
+    from echodrive.sim import UrbanVectorEnv
+
+    run_dir = Path(run_dir)
+    algo, seed, budget = config["algo"], int(config["seed"]), int(config["iterations"])
+    hp = hyperparameters_from_json(algo, config["hyperparameters"], str(run_dir / "config.json"))
+    rng = np.random.default_rng(seed)
+    learner = make_learner(algo, hp, rng, seed)
+    run = _Run(F1Tracker(), 0.0, 0)
+    if resume:
+        ckpt = load_checkpoint(run_dir, config)  # validates before anything is touched
+        learner.load(ckpt)
+        try:
+            rng.bit_generator.state = ckpt.state["rng"]
+            run = _Run(
+                F1Tracker.from_state_dict(ckpt.state["tracker"]),
+                float(ckpt.state["wall_s"]),
+                int(ckpt.state["env_steps"]),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            from echodrive.errors import ModelFormatError
+
+            raise ModelFormatError(f"{ckpt.path}: corrupt training state ({exc})") from None
+        truncate_metrics(run_dir / METRICS_FILE, run.tracker.episodes)
+
+    env = UrbanVectorEnv(
+        hp.num_envs,
+        config["scenario"],
+        max_steps=int(config["max_steps"]),
+        autoreset_mode="same_step",
+    )
+    obs, _ = env.reset(seed=train_reset_seed(seed, run.tracker.episodes))
+    feats = learner.features(obs)
+    epsilon = hp.epsilon.value(run.tracker.episodes)
+    actions = epsilon_greedy(learner.greedy(feats), epsilon, rng)
+    ep_return = np.zeros(hp.num_envs, dtype=np.float64)
+    next_ckpt = (run.tracker.episodes // checkpoint_every + 1) * checkpoint_every
+    interrupted = False
+
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=budget,
+        initial=run.tracker.episodes,
+        unit="ep",
+        desc=algo,
+        file=sys.stderr,
+        disable=not progress,
+        mininterval=0.5,
+        dynamic_ncols=True,
+    )
+    last_postfix = 0.0
+    try:
+        while run.tracker.episodes < budget:
+            if should_stop():
+                interrupted = True
+                break
+            obs, reward, terminated, truncated, info = env.step(actions)
+            run.env_steps += hp.num_envs
+            ep_return += reward
+            done = terminated | truncated
+            next_feats = learner.features(obs)
+            boot_feats = next_feats
+            if done.any():
+                boot_feats = next_feats.copy()
+                boot_feats[done] = learner.features(info["final_obs"][done])
+            next_actions = epsilon_greedy(learner.greedy(boot_feats), epsilon, rng)
+            loss = learner.update(
+                Transition(feats, actions, reward, boot_feats, next_actions, terminated)
+            )
+            if loss is not None:
+                run.loss_sum += loss
+                run.loss_n += 1
+            if done.any():
+                rows = np.flatnonzero(done)
+                n = _record_finished(run, rows, info, ep_return, epsilon, budget)
+                ep_return[rows] = 0.0
+                epsilon = hp.epsilon.value(run.tracker.episodes)
+                # Fresh episodes start with an action chosen in their own first state.
+                next_actions[rows] = epsilon_greedy(learner.greedy(next_feats[rows]), epsilon, rng)
+                bar.update(n)
+                now = time.monotonic()
+                if now - last_postfix > 0.5:
+                    bar.set_postfix(
+                        f1=f"{run.tracker.f1():.4f}",
+                        f1_win=f"{run.tracker.f1_window():.4f}",
+                        refresh=False,
+                    )
+                    last_postfix = now
+                if run.tracker.episodes >= next_ckpt and run.tracker.episodes < budget:
+                    _save(run_dir, config, learner, run, rng)
+                    next_ckpt = (run.tracker.episodes // checkpoint_every + 1) * checkpoint_every
+            feats, actions = next_feats, next_actions
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+        env.close()
+    _save(run_dir, config, learner, run, rng)
+    summary = summarize(config, run, interrupted=interrupted)
+    atomic_write_json(run_dir / SUMMARY_FILE, summary)
+    return summary
