@@ -1,0 +1,287 @@
+"""``echodrive export`` end to end: tiny real runs through the CLI, then every check.
+
+The session fixture trains one MLP-SARSA and one Q-learning run for 20
+episodes and exports both through the real command (CleanRL-style smoke
+test); parity uses 20,000 states here to keep CI short (the command's
+default is the issue's 100,000).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from echodrive.deploy import cheader
+from echodrive.deploy.discretize import state_index
+from echodrive.deploy.policy import NPZ_KEYS, load_policy, table_arrays, table_npz_bytes
+from echodrive.train import export
+from echodrive.train.checkpoint import load_run
+
+from echodrive.errors import ModelFormatError
+from echodrive.layout import SENSOR_ANGLES_DEG
+
+PARITY = 20_000
+CLI_TIMEOUT_S = 300  # [s] training + export on a loaded two-core machine
+
+
+def _cli(*args: str | Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
+    return subprocess.run(
+        [sys.executable, "-m", "echodrive", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=CLI_TIMEOUT_S,
+        env=env,
+    )
+
+
+def _ok(done: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done
+
+
+@pytest.fixture(scope="session")
+def runs(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("export")
+    out = {}
+    for algo in ("mlp-sarsa", "q-learning"):
+        run = root / f"run-{algo}"
+        _ok(
+            _cli(
+                "train",
+                "--algo",
+                algo,
+                "--iterations",
+                20,
+                "--seed",
+                0,
+                "--out",
+                run,
+                "--no-progress",
+            )
+        )
+        out[algo] = run
+    return out
+
+
+@pytest.fixture(scope="session")
+def exported(runs, tmp_path_factory) -> dict[str, tuple[Path, str]]:
+    root = tmp_path_factory.mktemp("exported")
+    out = {}
+    for algo, run in runs.items():
+        dest = root / algo
+        done = _ok(_cli("export", run, "--out", dest, "--parity-states", PARITY))
+        out[algo] = (dest, done.stdout)
+    return out
+
+
+def _report(dest: Path) -> dict:
+    return json.loads((dest / export.REPORT_FILE).read_text())
+
+
+def test_default_parity_is_the_issues_100k_states():
+    assert export.PARITY_STATES >= 100_000
+
+
+def test_onnx_file_is_valid_and_carries_metadata(exported):
+    dest, stdout = exported["mlp-sarsa"]
+    model = onnx.load(dest / "policy.onnx")
+    onnx.checker.check_model(model, full_check=True)
+    assert model.ir_version <= 10
+    assert all(o.version <= 20 for o in model.opset_import if o.domain in ("", "ai.onnx"))
+    (inp,), (out,) = model.graph.input, model.graph.output
+    assert inp.name == "ranges" and out.name == "q_values"
+    assert [d.dim_value for d in inp.type.tensor_type.shape.dim][1:] == [7]
+    assert inp.type.tensor_type.shape.dim[0].dim_param  # dynamic batch
+    props = {p.key: json.loads(p.value) for p in model.metadata_props}
+    assert props["sensor_angles_deg"] == list(SENSOR_ANGLES_DEG)
+    assert props["actions"] == ["FORWARD", "STOP", "LEFT", "RIGHT"]
+    assert props["units"] == "m" and props["range_min_m"] == 0.02 and props["range_max_m"] == 4.0
+    assert props["algorithm"] == "mlp-sarsa" and props["iterations"] == 20 and props["seed"] == 0
+    assert props["scenario"] == "urban" and len(props["scenario_hash"]) == 64
+    assert "echodrive_version" in props
+    assert "policy.onnx" in stdout and "max |dQ|" in stdout
+
+
+def test_onnx_round_trip_acts_like_torch(exported, runs):
+    dest, _ = exported["mlp-sarsa"]
+    net = load_run(runs["mlp-sarsa"]).q_network
+    states = export.parity_states("urban", 4000, seed=7).all
+    with torch.no_grad():
+        q_t = net(torch.from_numpy(states)).numpy()
+    with load_policy(dest / "policy.onnx") as policy:
+        assert policy.kind == "onnx"
+        np.testing.assert_allclose(policy.q_values_batch(states), q_t, rtol=0, atol=1e-3)
+        top2 = np.sort(q_t, axis=1)[:, -2:]
+        clear = top2[:, 1] - top2[:, 0] > 1e-3
+        assert np.array_equal(policy.act_batch(states)[clear], q_t.argmax(axis=1)[clear])
+
+
+def test_onnx_report_has_passing_parity(exported):
+    dest, _ = exported["mlp-sarsa"]
+    report = _report(dest)
+    p = report["parity"]
+    assert report["passed"] and p["passed"] and p["states"] == PARITY
+    assert p["rollout"]["states"] == p["uniform"]["states"] == PARITY // 2
+    assert p["max_abs_dq"] <= p["max_abs_dq_limit"]
+    assert p["greedy_mismatches_not_near_tie"] == 0 and p["single_sample_mismatches"] == 0
+    assert p["exporter"] == "torch.onnx.export(dynamo=True)"
+    assert report["files"]["policy.onnx"]["bytes"] == (dest / "policy.onnx").stat().st_size
+
+
+def test_onnx_parity_fails_when_a_weight_is_perturbed(exported, runs):
+    dest, _ = exported["mlp-sarsa"]
+    net = load_run(runs["mlp-sarsa"]).q_network
+    states = export.parity_states("urban", 2000, seed=3)
+    with load_policy(dest / "policy.onnx") as policy:
+        assert export.onnx_parity(policy, net, states)["passed"]
+        bad = copy.deepcopy(net)
+        with torch.no_grad():
+            bad.out.weight[0, 0] += 1e-3
+        report = export.onnx_parity(policy, bad, states)
+    assert not report["passed"]
+    assert report["max_abs_dq"] > report["max_abs_dq_limit"]
+
+
+def test_table_export_round_trip(exported, runs):
+    dest, stdout = exported["q-learning"]
+    art = load_run(runs["q-learning"])
+    with np.load(dest / "qtable.npz", allow_pickle=False) as data:
+        assert set(data.files) == set(NPZ_KEYS)
+        assert data["bin_edges_m"].dtype == np.float32 and data["q_fixed"].dtype == np.int16
+        assert data["greedy_action"].dtype == np.uint8
+        assert np.array_equal(data["greedy_action"], art.q_table.argmax(axis=1))
+        assert json.loads(str(data["metadata"]))["algorithm"] == "q-learning"
+    states = export.parity_states("urban", 4000, seed=5).all
+    with load_policy(dest / "qtable.npz") as policy:
+        want = art.q_table[state_index(states, art.bin_edges)].argmax(axis=1)
+        assert np.array_equal(policy.act_batch(states), want)
+    header = (dest / "qtable.h").read_text()
+    assert "#define ECHODRIVE_QTABLE_NUM_STATES 16384u" in header
+    assert "static inline uint8_t echodrive_qtable_action(const uint16_t range_mm[7])" in header
+    assert "qtable.h" in stdout and "C lookup mismatches" in stdout
+
+
+def test_table_report_has_passing_parity_including_c(exported):
+    p = _report(exported["q-learning"][0])["parity"]
+    assert p["passed"] and p["states"] == PARITY
+    assert p["npz_mismatches"] == 0 and p["npz_mm_mismatches"] == 0
+    if cheader.find_c_compiler() is None:
+        assert p["c_mismatches"] is None and "no C compiler" in p["c_skipped"]
+    else:
+        assert p["c_mismatches"] == 0 and p["c_states"] == PARITY + 4002
+
+
+def test_table_parity_fails_when_npz_or_header_is_perturbed(runs, tmp_path):
+    art = load_run(runs["q-learning"])
+    states = export.parity_states("urban", 2000, seed=4)
+    metadata = _report_metadata(art)
+    arrays = table_arrays(art.q_table, art.bin_edges, metadata)
+    arrays["greedy_action"] = (arrays["greedy_action"] + 1) % 4  # every row wrong
+    (tmp_path / "bad.npz").write_bytes(table_npz_bytes(arrays))
+    compiler = cheader.find_c_compiler()
+    exe = None
+    if compiler is not None:
+        header = tmp_path / "bad.h"
+        header.write_text(
+            cheader.render_c_header(
+                bin_edges_mm=arrays["bin_edges_mm"],
+                greedy_action=arrays["greedy_action"],
+                metadata=metadata,
+            )
+        )
+        exe = cheader.compile_lookup(header, tmp_path, compiler)
+    with load_policy(tmp_path / "bad.npz") as policy:
+        report = export.table_parity(art.q_table, art.bin_edges, policy, states, exe, "no compiler")
+    assert not report["passed"]
+    assert report["npz_mismatches"] == states.all.shape[0]
+    if exe is not None:
+        assert report["c_mismatches"] == report["c_states"]
+
+
+def _report_metadata(art) -> dict:
+    from echodrive.deploy.policy import make_metadata
+
+    return make_metadata(
+        algorithm=art.algo,
+        iterations=art.iterations_done,
+        seed=art.seed,
+        scenario=art.scenario,
+        scenario_hash=art.scenario_hash,
+    )
+
+
+def test_failed_parity_writes_only_the_report(runs, tmp_path, monkeypatch):
+    real = export.onnx_model_bytes
+
+    def perturbed(net, metadata):
+        bad = copy.deepcopy(net)
+        with torch.no_grad():
+            bad.hidden.bias += 0.5
+        return real(bad, metadata)
+
+    monkeypatch.setattr(export, "onnx_model_bytes", perturbed)
+    dest = tmp_path / "out"
+    with pytest.raises(ModelFormatError, match="failed its parity check"):
+        export.export_run(runs["mlp-sarsa"], dest, parity_count=2000)
+    assert sorted(p.name for p in dest.iterdir()) == [export.REPORT_FILE]
+    assert _report(dest)["passed"] is False
+
+
+def test_table_format_subset(runs, tmp_path):
+    dest = tmp_path / "npz-only"
+    export.export_run(runs["q-learning"], dest, formats=("npz",), parity_count=2000)
+    assert sorted(p.name for p in dest.iterdir()) == ["export_report.json", "qtable.npz"]
+
+
+# --- bad input through the real CLI: exit 2, one line, nothing written ----------------
+
+
+def _fails_cleanly(done: subprocess.CompletedProcess, message: str, out: Path) -> None:
+    assert done.returncode == 2, done.stderr
+    assert "Traceback" not in done.stderr
+    assert done.stderr.startswith("echodrive: error: ") and message in done.stderr
+    assert not out.exists()
+
+
+def test_header_request_for_mlp_run(runs, tmp_path):
+    out = tmp_path / "o"
+    done = _cli("export", runs["mlp-sarsa"], "--out", out, "--format", "header")
+    _fails_cleanly(done, "a C header needs a tabular run", out)
+
+
+def test_onnx_request_for_table_run(runs, tmp_path):
+    out = tmp_path / "o"
+    done = _cli("export", runs["q-learning"], "--out", out, "--format", "onnx")
+    _fails_cleanly(done, "not onnx", out)
+
+
+def test_missing_run_folder(tmp_path):
+    out = tmp_path / "o"
+    _fails_cleanly(_cli("export", tmp_path / "nope", "--out", out), "no such run folder", out)
+
+
+def test_truncated_checkpoint(runs, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(runs["mlp-sarsa"], run)
+    ckpt = run / "checkpoint.pt"
+    ckpt.write_bytes(ckpt.read_bytes()[:200])
+    out = tmp_path / "o"
+    _fails_cleanly(_cli("export", run, "--out", out), "checkpoint.pt", out)
+
+
+def test_out_is_a_file(runs, tmp_path):
+    out = tmp_path / "file"
+    out.write_text("keep me")
+    done = _cli("export", runs["q-learning"], "--out", out)
+    assert done.returncode == 2 and "is not a folder" in done.stderr
+    assert out.read_text() == "keep me"
