@@ -17,6 +17,9 @@ from echodrive.firmware_bridge.messages import Message
 
 _STD_MASK = 0x7FF  # 11-bit identifiers
 SLCAN_POLL_S = 0.001  # [s] pyserial read timeout python-can's slcan polls with
+#: Frames _recv_internal still reads after its deadline when they are waiting
+#: (enough to complete the largest message, a 5-frame sweep, several times over).
+MAX_LATE_FRAMES = 32
 
 
 def _bus_kwargs(url: LinkUrl) -> dict:
@@ -63,6 +66,7 @@ class CanLink(Link):
 
     def _recv_internal(self, timeout: float) -> Message | None:
         deadline = time.monotonic() + timeout
+        late_frames = 0
         while True:
             frame = self._bus.recv(timeout=max(0.0, deadline - time.monotonic()))
             if frame is None:
@@ -71,7 +75,11 @@ class CanLink(Link):
             if message is not None:
                 return message
             if time.monotonic() >= deadline:
-                return None
+                # Finish a sweep whose parts are already queued (timeout 0 is a
+                # poll), but never let endless traffic hold the caller.
+                late_frames += 1
+                if late_frames > MAX_LATE_FRAMES:
+                    return None
 
     def _close_internal(self) -> None:
         self._bus.shutdown()

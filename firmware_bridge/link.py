@@ -47,6 +47,8 @@ DEFAULT_SEND_TIMEOUT_S = 0.1  # [s] a write blocked this long means the device s
 MAX_SETTLE_S = 10.0  # [s] longest wait after opening a port we accept
 SEQ_MODULO = 256  # header sequence numbers are 8 bits
 UPTIME_MODULO_MS = 1 << 32  # Heartbeat.uptime_ms is a uint32 [ms]
+#: Messages recv() still takes after its deadline when they are already waiting.
+MAX_LATE_MESSAGES = 16
 
 
 class LinkKind(str, enum.Enum):
@@ -331,6 +333,7 @@ class Link(abc.ABC):
         """
         self._check_open()
         deadline = time.monotonic() + _checked_timeout(timeout)
+        late = 0
         while True:
             remaining = max(0.0, deadline - time.monotonic())
             message = self._guarded("recv", self._recv_internal, remaining)
@@ -341,9 +344,14 @@ class Link(abc.ABC):
                     self._tally.sensor_frames += 1
                     return message
                 self._note(message)
-            elif remaining <= 0.0 or time.monotonic() >= deadline:
-                self._tally.recv_timeouts += 1
-                return None
+            if time.monotonic() >= deadline:
+                # Past the deadline, keep draining what is already there (a poll
+                # with timeout 0 sees a status queued before the sensor frame),
+                # but only so much: a flood of heartbeats must not hold recv.
+                late += message is not None
+                if message is None or late > MAX_LATE_MESSAGES:
+                    self._tally.recv_timeouts += 1
+                    return None
 
     @property
     def counters(self) -> LinkCounters:

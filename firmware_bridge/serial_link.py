@@ -51,16 +51,17 @@ class SerialLink(Link):
 
     def _recv_internal(self, timeout: float) -> Message | None:
         deadline = time.monotonic() + timeout
-        while not self._queue:
+        while True:
+            if self._queue:
+                return self._queue.popleft()
             remaining = max(0.0, deadline - time.monotonic())
             self._port.timeout = remaining
             waiting = self._port.in_waiting
             data = self._port.read(min(max(1, waiting), READ_CHUNK_BYTES))
             if data:
                 self._queue.extend(self._decoder.feed(data))
-            elif remaining <= 0.0:
-                return None
-        return self._queue.popleft()
+            if remaining <= 0.0 and not self._queue:
+                return None  # one read past the deadline: endless garbage cannot hold us
 
     def _close_internal(self) -> None:
         self._port.close()

@@ -263,6 +263,31 @@ def test_recv_returns_none_after_about_the_timeout(pty_pair):
     assert 0.2 <= elapsed < 2.0
 
 
+def test_endless_garbage_cannot_hold_recv_past_its_deadline(pty_pair):
+    master, path = pty_pair
+    stop = threading.Event()
+
+    def babble() -> None:
+        while not stop.is_set():
+            with contextlib.suppress(BlockingIOError):
+                os.write(master, b"\x55" * 512)
+            time.sleep(0.001)
+
+    os.set_blocking(master, False)
+    writer = threading.Thread(target=babble, daemon=True)
+    with open_link(f"serial:{path}") as link:
+        writer.start()
+        try:
+            start = time.monotonic()
+            assert link.recv(timeout=0.2) is None
+            elapsed = time.monotonic() - start
+        finally:
+            stop.set()
+            writer.join(timeout=5)
+        assert link.counters.bytes_discarded > 0
+    assert 0.2 <= elapsed < 2.0
+
+
 def test_unplugged_serial_device_makes_recv_and_send_raise_link_error(pty_pair):
     master, path = pty_pair
     link = open_link(f"serial:{path}")
@@ -361,6 +386,27 @@ def test_can_link_recv_times_out_and_close_is_idempotent(virtual_device):
     assert link.closed
     with pytest.raises(LinkError, match="closed"):
         link.heartbeat()
+
+
+def test_recv_poll_drains_a_status_queued_before_the_sensor_frame(virtual_device):
+    channel, device_bus = virtual_device
+    encoder = CanEncoder(Node.DEVICE)
+    with open_link(f"can:virtual:{channel}") as link:
+        send_all(device_bus, encoder.encode(STATUS) + encoder.encode(sensor_frame(0)))
+        time.sleep(0.05)
+        assert link.recv(timeout=0.0) == sensor_frame(0)
+        assert link.last_status == STATUS
+
+
+def test_a_flood_of_heartbeats_cannot_hold_recv_past_its_deadline(virtual_device):
+    channel, device_bus = virtual_device
+    encoder = CanEncoder(Node.DEVICE)
+    flood = 5000
+    with open_link(f"can:virtual:{channel}") as link:
+        for uptime_ms in range(flood):
+            send_all(device_bus, encoder.encode(Heartbeat(uptime_ms)))
+        assert link.recv(timeout=0.01) is None
+        assert 0 < link.counters.heartbeats_received < flood
 
 
 # -- CAN over slcan across two processes --------------------------------------------
