@@ -81,10 +81,10 @@ class Renderer:
         self._draw_static()
         s, cfg = self.surface, self.cfg
         for x, y in world.red_xy[i]:
-            pygame.draw.circle(s, RED, self._px(x, y), max(2, int(cfg.red_radius_m * self.scale)))
+            pygame.draw.circle(s, RED, self._px(x, y), max(4, int(cfg.red_radius_m * self.scale)))
         for x, y, _h, _v in world.org[i]:
             pygame.draw.circle(
-                s, ORANGE, self._px(x, y), max(2, int(cfg.orange_radius_m * self.scale))
+                s, ORANGE, self._px(x, y), max(4, int(cfg.orange_radius_m * self.scale))
             )
         x, y, h = world.ego[i]
         for a, r in zip(sensor_angles_rad(), ranges, strict=True):
