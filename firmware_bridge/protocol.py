@@ -106,15 +106,11 @@ class _Layout:
 
 
 _RANGE_OK = frozenset(range(MIN_RANGE_MM, MAX_RANGE_MM + 1)) | {NO_ECHO_MM}
-_STATUS_MASK = int(
-    SensorStatus.NO_ECHO | SensorStatus.STUCK | SensorStatus.TIMEOUT | SensorStatus.STALE
-)
+_STATUS_MASK = sum(int(flag) for flag in SensorStatus)  # every defined status bit
 _NO_ECHO_BIT = int(SensorStatus.NO_ECHO)  # plain int: IntFlag arithmetic is slow
 _STATUS_OK = frozenset(range(_STATUS_MASK + 1))
 _HAS_NO_ECHO_BIT = frozenset(v for v in range(256) if v & _NO_ECHO_BIT)
-_FAULT_MASK = 0
-for _flag in FaultFlags:
-    _FAULT_MASK |= int(_flag)
+_FAULT_MASK = sum(int(flag) for flag in FaultFlags)  # every defined fault bit
 _ACTIONS = frozenset(int(a) for a in Action)
 _WATCHDOG_STATES = frozenset(int(s) for s in WatchdogState)
 _PERMILLE_MAX = 1000  # [permille] full duty
@@ -122,6 +118,7 @@ _U8, _U16, _U32 = 0xFF, 0xFFFF, 0xFFFF_FFFF
 
 
 def _sensor_problem(m: SensorFrame) -> str | None:
+    """What breaks the valid values of docs/protocol.md, or None; shared by encode and decode."""
     if not _RANGE_OK.issuperset(m.ranges_mm):
         i, v = next((i, v) for i, v in enumerate(m.ranges_mm) if v not in _RANGE_OK)
         return (
@@ -140,6 +137,7 @@ def _sensor_problem(m: SensorFrame) -> str | None:
 
 
 def _motor_problem(m: MotorCommand) -> str | None:
+    """Like :func:`_sensor_problem`, for MOTOR_COMMAND."""
     if m.action not in _ACTIONS:
         return f"action={m.action} is not an Action (0..{len(_ACTIONS) - 1})"
     for name in ("left_permille", "right_permille"):
@@ -150,6 +148,7 @@ def _motor_problem(m: MotorCommand) -> str | None:
 
 
 def _status_problem(m: DeviceStatus) -> str | None:
+    """Like :func:`_sensor_problem`, for DEVICE_STATUS."""
     if m.fault_flags & ~_FAULT_MASK:
         return (
             f"fault_flags=0x{m.fault_flags:04X} has bits outside FaultFlags "
