@@ -345,6 +345,7 @@ def measure_codec(n_frames: int, seed: int) -> dict[str, float]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``echodrive bench protocol``."""
     parser.add_argument("--json", action="store_true", help="print JSON (the only output format)")
     parser.add_argument(
         "--fuzz-inputs",
@@ -370,6 +371,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Print the JSON report; exit 1 if the fuzz saw an exception or a guaranteed class failed."""
     from echodrive.firmware_bridge import protocol
 
     from echodrive.errors import ConfigError
