@@ -248,8 +248,9 @@ class OnnxPolicy(Policy):
         # graph and reads 4 floats out, with no per-call dict or array allocation.
         self._in = np.zeros((1, NUM_SENSORS), dtype=np.float32)
         self._out = np.zeros((1, len(Action)), dtype=np.float32)
-        self._lo = np.float32(self.range_min_m)
-        self._hi = np.float32(self.range_max_m)
+        self._x, self._q = self._in[0], self._out[0]  # 1-D views, made once
+        self._lo = np.full(NUM_SENSORS, self.range_min_m, dtype=np.float32)
+        self._hi = np.full(NUM_SENSORS, self.range_max_m, dtype=np.float32)
         self._ones = np.ones(NUM_SENSORS, dtype=np.float32)
         self._binding = session.io_binding()
         self._binding.bind_cpu_input(ONNX_INPUT, self._in)
@@ -257,20 +258,24 @@ class OnnxPolicy(Policy):
         self._binding.bind_ortvalue_output(ONNX_OUTPUT, self._out_value)
         self._names = [ONNX_OUTPUT]
 
+    @property
+    def session(self) -> Any:
+        """The onnxruntime ``InferenceSession`` (None once closed)."""
+        return self._session
+
     def _run_one(self, ranges) -> np.ndarray:
-        if len(ranges) != NUM_SENSORS:
+        if len(ranges) != NUM_SENSORS:  # a length-1 reading would broadcast silently
             raise ValueError(f"expected {NUM_SENSORS} ranges, got {len(ranges)}")
         if self._session is None:
             raise RuntimeError(f"{self.path}: policy is closed")
-        x = self._in[0]
-        x[:] = ranges
-        np.maximum(x, self._lo, out=x)  # both propagate NaN ...
+        x = self._x
+        np.maximum(ranges, self._lo, out=x)  # copies in; maximum and minimum keep NaN ...
         np.minimum(x, self._hi, out=x)
         total = x.dot(self._ones)  # ... so a NaN reading makes this NaN (1 us, vs 3 for isnan)
         if total != total:
             raise ValueError("ranges contain NaN")
         self._session.run_with_iobinding(self._binding)
-        return self._out[0]
+        return self._q
 
     def act(self, ranges) -> Action:
         return _ACTIONS[int(self._run_one(ranges).argmax())]

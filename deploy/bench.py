@@ -1,0 +1,182 @@
+"""Policy act() latency, load time and file sizes on this machine, as one JSON object.
+
+``echodrive bench runtime`` times ``Policy.act`` one reading at a time, as the
+car's control loop calls it, for ``policy.onnx`` and ``qtable.npz``. Without
+``--model``/``--table`` it builds both through the real CLI (``echodrive
+train`` for 20 iterations, then ``echodrive export``) in a temporary folder and
+says so in ``models``. When ``deploy/loopbench.py`` is present, the whole-loop
+figures (runtime against the emulator over a pty) are merged in; ``--no-loop``
+skips them. This process never imports torch (``torch_imported`` proves it).
+
+Targets (issue 4): ONNX act p99 <= 50 us, table act p99 <= 10 us, load <= 1 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from echodrive.errors import EchodriveError
+
+BUILD_TIMEOUT_S = 600.0  # [s] to train and export a tiny model on a loaded machine
+DISTINCT_READINGS = 1024  # readings cycled through, so no cache sees one input only
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", type=Path, help="policy.onnx to time (default: build one)")
+    parser.add_argument("--table", type=Path, help="qtable.npz to time (default: build one)")
+    parser.add_argument("--calls", type=int, default=20_000, help="timed act() calls per model")
+    parser.add_argument("--warmup", type=int, default=2_000, help="untimed calls first")
+    parser.add_argument("--no-loop", action="store_true", help="skip the whole-loop benchmark")
+    parser.add_argument("--json", action="store_true", help="compact JSON on one line")
+
+
+def _build(kind: str, folder: Path) -> Path:
+    """Train a 20-iteration run and export it through the real CLI; return the policy file."""
+    algo, name = ("mlp-sarsa", "policy.onnx") if kind == "onnx" else ("q-learning", "qtable.npz")
+    run_dir, out_dir = folder / f"run-{algo}", folder / f"export-{algo}"
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
+    for cmd in (
+        ["train", "--algo", algo, "--iterations", "20", "--seed", "0", "--out", str(run_dir),
+         "--no-progress"],
+        ["export", str(run_dir), "--out", str(out_dir)],
+    ):  # fmt: skip
+        full = [sys.executable, "-m", "echodrive", *cmd]
+        done = subprocess.run(
+            full, capture_output=True, text=True, timeout=BUILD_TIMEOUT_S, env=env
+        )
+        if done.returncode != 0:
+            raise EchodriveError(
+                f"building the bench {kind} model failed: {' '.join(cmd)}\n{done.stderr}"
+            )
+    return out_dir / name
+
+
+def _percentiles_us(samples_ns) -> tuple[float, float, float]:
+    import numpy as np
+
+    arr = np.asarray(samples_ns, dtype=np.float64) / 1000.0
+    p50, p99 = np.percentile(arr, [50, 99])
+    return round(float(p50), 2), round(float(p99), 2), round(float(arr.max()), 2)
+
+
+def _time_act(policy, readings, calls: int, warmup: int) -> tuple[float, float, float]:
+    """p50, p99 and max of one act() call [us], cycling through ``readings``."""
+    act, n = policy.act, len(readings)
+    for i in range(warmup):
+        act(readings[i % n])
+    samples = [0] * calls
+    clock = time.perf_counter_ns
+    for i in range(calls):
+        reading = readings[i % n]
+        t0 = clock()
+        act(reading)
+        samples[i] = clock() - t0
+    return _percentiles_us(samples)
+
+
+def _time_bare_run(policy, readings, calls: int) -> tuple[float, float, float]:
+    """The same session called the plain way (``session.run`` with a feed dict), for reference."""
+    import numpy as np
+
+    session, n = policy.session, len(readings)
+    batch = [np.ascontiguousarray(r[None, :]) for r in readings]
+    names = ["q_values"]
+    for i in range(min(calls, 2_000)):
+        session.run(names, {"ranges": batch[i % n]})
+    samples = [0] * calls
+    for i in range(calls):
+        feed = {"ranges": batch[i % n]}
+        t0 = time.perf_counter_ns()
+        session.run(names, feed)
+        samples[i] = time.perf_counter_ns() - t0
+    return _percentiles_us(samples)
+
+
+def _bench_file(path: Path, kind: str, args, readings) -> dict:
+    from echodrive.deploy.policy import load_policy
+
+    t0 = time.perf_counter()
+    policy = load_policy(path)
+    load_s = time.perf_counter() - t0
+    with policy:
+        if policy.kind != kind:
+            raise EchodriveError(f"{path}: is a {policy.kind} policy, expected {kind}")
+        p50, p99, worst = _time_act(policy, readings, args.calls, args.warmup)
+        out = {
+            f"{kind}_act_us_p50": p50,
+            f"{kind}_act_us_p99": p99,
+            f"{kind}_act_us_max": worst,
+            f"{kind}_load_s": round(load_s, 4),
+            f"{kind}_file_bytes": path.stat().st_size,
+        }
+        if kind == "onnx":
+            b50, b99, _ = _time_bare_run(policy, readings, args.calls)
+            out.update(onnx_bare_run_us_p50=b50, onnx_bare_run_us_p99=b99)
+    return out
+
+
+def _loop_figures(model: Path) -> dict:
+    try:
+        loopbench = importlib.import_module("echodrive.deploy.loopbench")
+    except ModuleNotFoundError as exc:
+        if exc.name != "echodrive.deploy.loopbench":
+            raise
+        return {"loop": "skipped: deploy/loopbench.py not present"}
+    return loopbench.run_loop_bench(str(model))
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+    import onnxruntime
+
+    from echodrive.layout import NUM_SENSORS, RANGE_MAX_M, RANGE_MIN_M
+
+    if args.calls < 100 or args.warmup < 0:
+        raise EchodriveError("--calls must be >= 100 and --warmup >= 0")
+    rng = np.random.default_rng(0)
+    readings = list(
+        rng.uniform(RANGE_MIN_M, RANGE_MAX_M, (DISTINCT_READINGS, NUM_SENSORS)).astype(np.float32)
+    )
+    with tempfile.TemporaryDirectory(prefix="echodrive-bench-runtime-") as tmp:
+        built = []
+        model, table = args.model, args.table
+        if model is None:
+            model = _build("onnx", Path(tmp))
+            built.append("onnx")
+        if table is None:
+            table = _build("table", Path(tmp))
+            built.append("table")
+        result = {
+            "bench": "runtime",
+            "models": (
+                f"built by `echodrive train --iterations 20` + `echodrive export`: {', '.join(built)}"
+                if built
+                else "given"
+            ),
+            "onnx_model": str(args.model) if args.model else "policy.onnx (built)",
+            "table_model": str(args.table) if args.table else "qtable.npz (built)",
+            "calls": args.calls,
+            **_bench_file(model, "onnx", args, readings),
+            **_bench_file(table, "table", args, readings),
+        }
+        result["load_s"] = max(result["onnx_load_s"], result["table_load_s"])
+        result["torch_imported"] = "torch" in sys.modules
+        result.update(
+            python=platform.python_version(),
+            onnxruntime=onnxruntime.__version__,
+            cpus=os.cpu_count(),
+            load_average_1min=round(os.getloadavg()[0], 2),
+        )
+        if not args.no_loop:
+            result.update(_loop_figures(model))
+    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+    return 0
