@@ -69,7 +69,7 @@ def _uniform(rng, i):
 
 @numba.njit(cache=True)
 def _route_pose(rpts, rcum, rstart, route, s, idx):
-    """Position, heading and segment index at arc length s on a route, searching from idx."""
+    """Position and segment index at arc length s on a route, searching from idx."""
     base = rstart[route]
     last = rstart[route + 1] - 2  # index of the last segment's start point
     if idx > last or rcum[base + idx] > s:
@@ -81,8 +81,13 @@ def _route_pose(rpts, rcum, rstart, route, s, idx):
     f = (s - rcum[k]) / seg
     x = rpts[k, 0] + f * (rpts[k + 1, 0] - rpts[k, 0])
     y = rpts[k, 1] + f * (rpts[k + 1, 1] - rpts[k, 1])
-    h = math.atan2(rpts[k + 1, 1] - rpts[k, 1], rpts[k + 1, 0] - rpts[k, 0])
-    return x, y, h, idx
+    return x, y, idx
+
+
+@numba.njit(cache=True)
+def _route_heading(rpts, rstart, route, idx):
+    k = rstart[route] + idx
+    return math.atan2(rpts[k + 1, 1] - rpts[k, 1], rpts[k + 1, 0] - rpts[k, 0])
 
 
 @numba.njit(cache=True)
@@ -103,7 +108,8 @@ def _reset_env(i, reseed, P, rpts, rcum, rstart, rlen, ego, steps, dist, red_rou
     if reseed:
         rng[i] = _next_u64(rng, i)
     r, s = _random_route_point(rng, i, rlen)
-    x, y, h, _ = _route_pose(rpts, rcum, rstart, r, s, 0)
+    x, y, idx = _route_pose(rpts, rcum, rstart, r, s, 0)
+    h = _route_heading(rpts, rstart, r, idx)
     ego[i, 0], ego[i, 1], ego[i, 2] = x, y, h
     steps[i] = 0
     dist[i] = 0.0
@@ -111,7 +117,7 @@ def _reset_env(i, reseed, P, rpts, rcum, rstart, rlen, ego, steps, dist, red_rou
     for j in range(red_s.shape[1]):
         for _try in range(64):
             r, s = _random_route_point(rng, i, rlen)
-            rx, ry, _, idx = _route_pose(rpts, rcum, rstart, r, s, 0)
+            rx, ry, idx = _route_pose(rpts, rcum, rstart, r, s, 0)
             if (rx - x) ** 2 + (ry - y) ** 2 >= clear2:
                 break
         red_route[i, j], red_s[i, j], red_idx[i, j] = r, s, idx
@@ -137,66 +143,27 @@ def _cell(x, y, gorigin, gshape, cell):
 
 
 @numba.njit(cache=True)
-def _sense(i, P, angles, offsets, segs, circles, gorigin, gshape, cstart, citems, ego, red_xy,
-           org, rng, out):  # fmt: skip
-    """Write the seven quantised HC-SR04 readings of environment i into out[i].
+def _cull(i, P, segs, gorigin, gshape, cstart, citems, ego, cand):
+    """List in cand[i] the border segments within sensing reach of car i.
 
-    ``angles`` and ``offsets`` hold (cos, sin) of the sensor axes relative to
-    the heading and of the ray offsets inside a beam.
+    Returns their count and the distance to the nearest border segment.
     """
-    x, y, h = ego[i, 0], ego[i, 1], ego[i, 2]
-    er = P[P_EGO_R]
-    reach = P[P_RANGE] + er + 0.05  # [m] sensors sit on the body; rays end at the max range
-    # Obstacles that any ray could reach this step.
-    n_red, n_org = red_xy.shape[1], org.shape[1]
-    near = np.empty((n_red + n_org, 3))
-    m = 0
-    for j in range(n_red):
-        lim = reach + P[P_RED_R]
-        if (red_xy[i, j, 0] - x) ** 2 + (red_xy[i, j, 1] - y) ** 2 < lim * lim:
-            near[m, 0], near[m, 1], near[m, 2] = red_xy[i, j, 0], red_xy[i, j, 1], P[P_RED_R]
-            m += 1
-    for j in range(n_org):
-        lim = reach + P[P_ORG_R]
-        if (org[i, j, 0] - x) ** 2 + (org[i, j, 1] - y) ** 2 < lim * lim:
-            near[m, 0], near[m, 1], near[m, 2] = org[i, j, 0], org[i, j, 1], P[P_ORG_R]
-            m += 1
-    # Border segments within reach of the car, from its culling cell.
+    x, y = ego[i, 0], ego[i, 1]
+    reach = P[P_RANGE] + P[P_EGO_R] + 0.05  # [m] sensors sit on the body; rays end at max range
     c = _cell(x, y, gorigin, gshape, P[P_CELL])
-    cand = np.empty(cstart[c + 1] - cstart[c], dtype=np.int64)
-    nc = 0
+    nc, dmin = 0, INF
     for n in range(cstart[c], cstart[c + 1]):
         sg = citems[n]
-        if point_segment_distance(x, y, segs[sg, 0], segs[sg, 1], segs[sg, 2], segs[sg, 3]) < reach:
-            cand[nc] = sg
+        d = point_segment_distance(x, y, segs[sg, 0], segs[sg, 1], segs[sg, 2], segs[sg, 3])
+        dmin = min(dmin, d)
+        if d < reach:
+            cand[i, nc] = sg
             nc += 1
-    ch, sh = math.cos(h), math.sin(h)
-    for k in range(angles.shape[0]):
-        ux = ch * angles[k, 0] - sh * angles[k, 1]  # sensor axis, rotated into the world
-        uy = sh * angles[k, 0] + ch * angles[k, 1]
-        sx, sy = x + er * ux, y + er * uy
-        best = INF
-        for q in range(offsets.shape[0]):
-            dx = ux * offsets[q, 0] - uy * offsets[q, 1]
-            dy = uy * offsets[q, 0] + ux * offsets[q, 1]
-            for n in range(nc):
-                sg = cand[n]
-                t = ray_segment(sx, sy, dx, dy, segs[sg, 0], segs[sg, 1], segs[sg, 2], segs[sg, 3])
-                best = min(best, t)
-            for n in range(circles.shape[0]):
-                t = ray_circle(sx, sy, dx, dy, circles[n, 0], circles[n, 1], circles[n, 2])
-                best = min(best, t)
-            for n in range(m):
-                best = min(best, ray_circle(sx, sy, dx, dy, near[n, 0], near[n, 1], near[n, 2]))
-        if P[P_NOISE] > 0.0 and best < INF:
-            u1 = max(_uniform(rng, i), 1e-300)
-            u2 = _uniform(rng, i)
-            best += P[P_NOISE] * math.sqrt(-2.0 * math.log(u1)) * math.cos(_TWO_PI * u2)
-        out[i, k] = quantize(best, P[P_SOUND])
+    return nc, dmin
 
 
 @numba.njit(cache=True)
-def _collision(i, P, segs, circles, gorigin, gshape, cstart, citems, ego, red_xy, org):
+def _collision(i, P, circles, ego, red_xy, org, border_dist):
     """COLLISION_OBSTACLE if the ego disc touches any obstacle, else BORDER or NONE."""
     x, y, er = ego[i, 0], ego[i, 1], P[P_EGO_R]
     for j in range(red_xy.shape[1]):
@@ -207,16 +174,77 @@ def _collision(i, P, segs, circles, gorigin, gshape, cstart, citems, ego, red_xy
         lim = er + P[P_ORG_R]
         if (org[i, j, 0] - x) ** 2 + (org[i, j, 1] - y) ** 2 < lim * lim:
             return COLLISION_OBSTACLE
-    c = _cell(x, y, gorigin, gshape, P[P_CELL])
-    for n in range(cstart[c], cstart[c + 1]):
-        sg = citems[n]
-        if point_segment_distance(x, y, segs[sg, 0], segs[sg, 1], segs[sg, 2], segs[sg, 3]) < er:
-            return COLLISION_BORDER
+    if border_dist < er:
+        return COLLISION_BORDER
     for n in range(circles.shape[0]):
         lim = er + circles[n, 2]
         if (circles[n, 0] - x) ** 2 + (circles[n, 1] - y) ** 2 < lim * lim:
             return COLLISION_BORDER
     return COLLISION_NONE
+
+
+@numba.njit(cache=True)
+def _sense(i, P, angles, offsets, segs, circles, ego, red_xy, org, rng, cand, nc, near, out):
+    """Write the seven quantised HC-SR04 readings of environment i into out[i].
+
+    ``angles`` and ``offsets`` hold (cos, sin) of the sensor axes relative to
+    the heading and of the ray offsets inside a beam; ``cand[i, :nc]`` are the
+    border segments in reach (from ``_cull``); ``near[i]`` is scratch space.
+    """
+    x, y, h = ego[i, 0], ego[i, 1], ego[i, 2]
+    er = P[P_EGO_R]
+    reach = P[P_RANGE] + er + 0.05  # [m]
+    # Obstacles that any ray could reach this step.
+    m = 0
+    for j in range(red_xy.shape[1]):
+        lim = reach + P[P_RED_R]
+        if (red_xy[i, j, 0] - x) ** 2 + (red_xy[i, j, 1] - y) ** 2 < lim * lim:
+            near[i, m, 0], near[i, m, 1], near[i, m, 2] = (
+                red_xy[i, j, 0],
+                red_xy[i, j, 1],
+                P[P_RED_R],
+            )
+            m += 1
+    for j in range(org.shape[1]):
+        lim = reach + P[P_ORG_R]
+        if (org[i, j, 0] - x) ** 2 + (org[i, j, 1] - y) ** 2 < lim * lim:
+            near[i, m, 0], near[i, m, 1], near[i, m, 2] = org[i, j, 0], org[i, j, 1], P[P_ORG_R]
+            m += 1
+    ch, sh = math.cos(h), math.sin(h)
+    for k in range(angles.shape[0]):
+        ux = ch * angles[k, 0] - sh * angles[k, 1]  # sensor axis, rotated into the world
+        uy = sh * angles[k, 0] + ch * angles[k, 1]
+        sx, sy = x + er * ux, y + er * uy
+        best = INF
+        for q in range(offsets.shape[0]):
+            dx = ux * offsets[q, 0] - uy * offsets[q, 1]
+            dy = uy * offsets[q, 0] + ux * offsets[q, 1]
+            for n in range(nc):
+                sg = cand[i, n]
+                t = ray_segment(sx, sy, dx, dy, segs[sg, 0], segs[sg, 1], segs[sg, 2], segs[sg, 3])
+                best = min(best, t)
+            for n in range(circles.shape[0]):
+                t = ray_circle(sx, sy, dx, dy, circles[n, 0], circles[n, 1], circles[n, 2])
+                best = min(best, t)
+            for n in range(m):
+                t = ray_circle(sx, sy, dx, dy, near[i, n, 0], near[i, n, 1], near[i, n, 2])
+                best = min(best, t)
+        if P[P_NOISE] > 0.0 and best < INF:
+            u1 = max(_uniform(rng, i), 1e-300)
+            u2 = _uniform(rng, i)
+            best += P[P_NOISE] * math.sqrt(-2.0 * math.log(u1)) * math.cos(_TWO_PI * u2)
+        out[i, k] = quantize(best, P[P_SOUND])
+
+
+@numba.njit(cache=True)
+def _observe(i, P, angles, offsets, geo, st, obs):
+    """Collision code of car i now, and its readings written to obs[i]."""
+    segs, circles, gorigin, gshape, cstart, citems = geo[0], geo[1], geo[2], geo[3], geo[4], geo[5]
+    ego, red_xy, org, rng, cand, near = st[0], st[7], st[8], st[9], st[10], st[11]
+    nc, border_dist = _cull(i, P, segs, gorigin, gshape, cstart, citems, ego, cand)
+    code = _collision(i, P, circles, ego, red_xy, org, border_dist)
+    _sense(i, P, angles, offsets, segs, circles, ego, red_xy, org, rng, cand, nc, near, obs)
+    return code
 
 
 @numba.njit(cache=True)
@@ -231,7 +259,7 @@ def _move_traffic(
             s -= rlen[r]
             red_idx[i, j] = 0
         red_s[i, j] = s
-        rx, ry, _, idx = _route_pose(rpts, rcum, rstart, r, s, red_idx[i, j])
+        rx, ry, idx = _route_pose(rpts, rcum, rstart, r, s, red_idx[i, j])
         red_xy[i, j, 0], red_xy[i, j, 1], red_idx[i, j] = rx, ry, idx
     lim = P[P_HALF] - P[P_ORG_R]
     for j in range(org.shape[1]):
@@ -250,19 +278,18 @@ def _move_traffic(
 
 @numba.njit(cache=True)
 def _reset_and_sense(i, reseed, P, angles, offsets, geo, st, obs):
-    segs, circles, gorigin, gshape, cstart, citems, rpts, rcum, rstart, rlen = geo
-    ego, steps, dist, red_route, red_idx, red_s, red_v, red_xy, org, rng = st
+    rpts, rcum, rstart, rlen = geo[6], geo[7], geo[8], geo[9]
+    ego, steps, dist, red_route, red_idx, red_s, red_v, red_xy, org, rng = st[:10]
     _reset_env(i, reseed, P, rpts, rcum, rstart, rlen, ego, steps, dist, red_route, red_idx,
                red_s, red_v, red_xy, org, rng)  # fmt: skip
-    _sense(i, P, angles, offsets, segs, circles, gorigin, gshape, cstart, citems, ego, red_xy, org,
-           rng, obs)  # fmt: skip
+    _observe(i, P, angles, offsets, geo, st, obs)
 
 
 @numba.njit(cache=True)
 def _advance(i, v, w, P, angles, offsets, geo, st, obs):
     """One control period of environment i; returns its collision code."""
-    segs, circles, gorigin, gshape, cstart, citems, rpts, rcum, rstart, rlen = geo
-    ego, steps, dist, red_route, red_idx, red_s, red_v, red_xy, org, rng = st
+    rpts, rcum, rstart, rlen = geo[6], geo[7], geo[8], geo[9]
+    ego, steps, dist, red_route, red_idx, red_s, red_v, red_xy, org, rng = st[:10]
     dt = P[P_DT]
     h_mid = ego[i, 2] + 0.5 * w * dt  # midpoint heading: second-order exact for arcs
     ego[i, 0] += v * dt * math.cos(h_mid)
@@ -273,10 +300,7 @@ def _advance(i, v, w, P, angles, offsets, geo, st, obs):
     _move_traffic(
         i, P, rpts, rcum, rstart, rlen, red_route, red_idx, red_s, red_v, red_xy, org, rng
     )
-    code = _collision(i, P, segs, circles, gorigin, gshape, cstart, citems, ego, red_xy, org)
-    _sense(i, P, angles, offsets, segs, circles, gorigin, gshape, cstart, citems, ego, red_xy, org,
-           rng, obs)  # fmt: skip
-    return code
+    return _observe(i, P, angles, offsets, geo, st, obs)
 
 
 @numba.njit(cache=True)
@@ -379,8 +403,12 @@ class BatchWorld:
         self.red_xy = np.zeros((n, r, 2))
         self.org = np.zeros((n, o, 4))
         self.rng = np.zeros(n, dtype=np.uint64)
+        # Per-env scratch for the sensing kernel (no allocation in the hot loop).
+        widest_cell = int(np.diff(g.cell_start).max(initial=0))
+        self._cand = np.zeros((n, max(widest_cell, 1)), dtype=np.int64)
+        self._near = np.zeros((n, max(r + o, 1), 3))
         self._st = (self.ego, self.steps, self.dist, self.red_route, self.red_idx, self.red_s,
-                    self.red_v, self.red_xy, self.org, self.rng)  # fmt: skip
+                    self.red_v, self.red_xy, self.org, self.rng, self._cand, self._near)  # fmt: skip
         self.needs_reset = np.zeros(n, dtype=np.bool_)
         self.obs = np.zeros((n, len(self.angles)), dtype=np.float32)
         self.final_obs = np.zeros_like(self.obs)
@@ -401,6 +429,12 @@ class BatchWorld:
         self.needs_reset[index] = False
         _reset_many(index, states is None, self.params, self.angles, self.offsets, self._geo,
                     self._st, self.obs)  # fmt: skip
+
+    def collision_now(self, i: int) -> int:
+        """Collision code of env ``i`` in its current state (refreshes its readings)."""
+        return int(
+            _observe(i, self.params, self.angles, self.offsets, self._geo, self._st, self.obs)
+        )
 
     def step(self, twist: np.ndarray) -> None:
         """Advance every env by one control period with (speed, turn rate) rows of ``twist``."""

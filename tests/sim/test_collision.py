@@ -8,7 +8,6 @@ from echodrive.sim.physics import (
     COLLISION_NONE,
     COLLISION_OBSTACLE,
     BatchWorld,
-    _collision,
     seed_to_state,
 )
 from echodrive.sim.scenario import get_scenario
@@ -24,9 +23,7 @@ def world():
 
 
 def _code(w):
-    g = w.geometry
-    return _collision(0, w.params, g.segments, g.circles, g.grid_origin, g.grid_shape,
-                      g.cell_start, g.cell_items, w.ego, w.red_xy, w.org)  # fmt: skip
+    return w.collision_now(0)
 
 
 def test_clear_road_is_no_collision(world):
