@@ -1,34 +1,11 @@
-"""Training test helpers: the real CLI in a subprocess, and tiny runs of each learner."""
+"""Training test fixtures: tiny runs of each learner through the real CLI."""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-
-TINY_ITERATIONS = 20
-
-
-def cli_env() -> dict[str, str]:
-    env = dict(os.environ)
-    env.setdefault("SDL_VIDEODRIVER", "dummy")
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
-
-
-def run_cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
-    """``echodrive ARGS`` as a user runs it; killed on timeout so nothing outlives the test."""
-    return subprocess.run(
-        [sys.executable, "-m", "echodrive", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=cli_env(),
-        check=False,
-    )
+from train_cli_helpers import TINY_ITERATIONS, run_cli
 
 
 @pytest.fixture(scope="session")

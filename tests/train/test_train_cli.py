@@ -1,0 +1,226 @@
+"""``echodrive train`` and ``evaluate`` through the real CLI (CleanRL-style tiny budgets)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import TINY_ITERATIONS, cli_env, run_cli
+from echodrive.train.checkpoint import load_run
+
+
+def _episodes(run: Path) -> list[int]:
+    with open(run / "metrics.csv", newline="") as f:
+        return [int(r["episode"]) for r in csv.DictReader(f)]
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+@pytest.mark.parametrize("algo", ["q-learning", "sarsa", "mlp-sarsa"])
+def test_tiny_run_of_each_algorithm(tiny_runs, algo):
+    run = tiny_runs[algo]
+    names = {p.name for p in run.iterdir()}
+    assert {"config.json", "metrics.csv", "summary.json"} <= names
+    assert ("checkpoint.pt" if algo == "mlp-sarsa" else "checkpoint.npz") in names
+    assert not [n for n in names if n.endswith(".tmp")]
+    assert _episodes(run) == list(range(1, TINY_ITERATIONS + 1))
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["iterations_done"] == TINY_ITERATIONS and summary["complete"]
+    assert summary["tp"] + summary["fp"] + summary["fn"] == TINY_ITERATIONS
+    assert load_run(run).iterations_done == TINY_ITERATIONS
+
+
+def test_evaluate_a_run_as_json(tiny_runs):
+    proc = run_cli(
+        "evaluate", str(tiny_runs["sarsa"]), "--seeds", "10000-10002", "--no-free-drive", "--json"
+    )
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["seeds"] == [10000, 10001, 10002]
+    assert result["tp"] + result["fp"] + result["fn"] == 3
+    assert [e["seed"] for e in result["episodes"]] == [10000, 10001, 10002]
+
+
+def test_evaluate_baseline_with_free_drive_matches_single_env_episodes():
+    import numpy as np
+    from echodrive.sim import UrbanEnv
+    from echodrive.sim.baselines import POLICIES
+
+    proc = run_cli("evaluate", "--policy", "forward", "--seeds", "10000-10003", "--json")
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    rng = np.random.default_rng(0)
+    for ep in result["episodes"]:
+        env = UrbanEnv("urban", max_steps=1000)
+        obs, _ = env.reset(seed=ep["seed"])
+        steps, term, trunc = 0, False, False
+        while not (term or trunc):
+            a = int(POLICIES["forward"](obs[None], rng)[0])
+            obs, _, term, trunc, info = env.step(a)
+            steps += 1
+        assert (steps, info["distance_m"]) == (ep["steps"], pytest.approx(ep["distance_m"]))
+    assert result["collision_free_km_median"] < 1.0  # always-forward crashes soon
+    assert len(result["collision_free"]) == 4
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--algo", "dqn", "--iterations", "5"], "unknown algorithm 'dqn'"),
+        (["--algo", "sarsa", "--iterations", "0"], "--iterations must be a positive"),
+        (["--algo", "sarsa", "--iterations", "-3"], "--iterations must be a positive"),
+    ],
+)
+def test_bad_training_arguments_exit_2_without_traceback(tmp_path, args, message):
+    proc = run_cli("train", *args, "--out", str(tmp_path / "run"), "--no-progress")
+    assert proc.returncode == 2
+    assert message in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_existing_run_folder_is_not_overwritten(tiny_runs):
+    before = _snapshot(tiny_runs["sarsa"])
+    proc = run_cli(
+        "train",
+        "--algo",
+        "sarsa",
+        "--iterations",
+        "5",
+        "--out",
+        str(tiny_runs["sarsa"]),
+        "--no-progress",
+    )
+    assert proc.returncode == 2 and "--resume" in proc.stderr
+    assert _snapshot(tiny_runs["sarsa"]) == before
+
+
+def test_resume_of_foreign_or_corrupt_folders_exits_2_and_touches_nothing(tiny_runs, tmp_path):
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("hello")
+    proc = run_cli("train", "--resume", "--out", str(foreign), "--no-progress")
+    assert proc.returncode == 2 and "config.json" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+    import shutil
+
+    run = tmp_path / "corrupt"
+    shutil.copytree(tiny_runs["mlp-sarsa"], run)
+    (run / "checkpoint.pt").write_bytes(b"\x00garbage")
+    before = _snapshot(run)
+    proc = run_cli("train", "--resume", "--iterations", "40", "--out", str(run), "--no-progress")
+    assert proc.returncode == 2 and "checkpoint.pt" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert _snapshot(run) == before
+
+    proc = run_cli("train", "--resume", "--algo", "sarsa", "--out", str(tiny_runs["q-learning"]))
+    assert proc.returncode == 2 and "differs" in proc.stderr
+
+
+def test_resume_extends_a_run_with_a_continuing_metrics_csv(tiny_runs, tmp_path):
+    import shutil
+
+    run = tmp_path / "extend"
+    shutil.copytree(tiny_runs["q-learning"], run)
+    proc = run_cli("train", "--resume", "--iterations", "45", "--out", str(run), "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    assert _episodes(run) == list(range(1, 46))
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["iterations_done"] == 45
+    assert summary["tp"] + summary["fp"] + summary["fn"] == 45
+    assert json.loads((run / "config.json").read_text())["iterations"] == 45
+
+
+def _start_training(out: Path, *extra: str) -> subprocess.Popen:
+    cmd = [
+        sys.executable,
+        "-m",
+        "echodrive",
+        "train",
+        "--algo",
+        "sarsa",
+        "--iterations",
+        "1000000",
+        "--checkpoint-every",
+        "20",
+        "--out",
+        str(out),
+        "--no-progress",
+        *extra,
+    ]
+    return subprocess.Popen(
+        cmd, env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+
+
+def _wait_for_checkpoint(proc: subprocess.Popen, out: Path, episodes: int, timeout_s: float):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        try:
+            if load_run(out).iterations_done >= episodes:
+                return
+        except Exception:  # not written yet
+            pass
+        time.sleep(0.1)
+    raise AssertionError(f"no checkpoint with {episodes} episodes within {timeout_s} s")
+
+
+def test_sigkill_then_resume_loses_at_most_one_checkpoint_interval(tmp_path):
+    out = tmp_path / "killed"
+    proc = _start_training(out)
+    try:
+        _wait_for_checkpoint(proc, out, 40, 90)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+    saved = load_run(out).iterations_done
+    assert saved >= 40
+    assert _episodes(out)[:saved] == list(range(1, saved + 1))
+    target = saved + 30
+    res = run_cli(
+        "train",
+        "--resume",
+        "--iterations",
+        str(target),
+        "--out",
+        str(out),
+        "--no-progress",
+        "--checkpoint-every",
+        "20",
+    )
+    assert res.returncode == 0, res.stderr
+    assert _episodes(out) == list(range(1, target + 1))
+    assert json.loads((out / "summary.json").read_text())["iterations_done"] == target
+
+
+def test_ctrl_c_saves_and_exits_0(tmp_path):
+    out = tmp_path / "interrupted"
+    proc = _start_training(out)
+    try:
+        _wait_for_checkpoint(proc, out, 20, 90)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, stderr
+    assert "interrupted" in stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] and not summary["complete"]
+    assert load_run(out).iterations_done == summary["iterations_done"]
+    assert _episodes(out) == list(range(1, summary["iterations_done"] + 1))
+    assert os.listdir(out) and not [n for n in os.listdir(out) if n.endswith(".tmp")]
