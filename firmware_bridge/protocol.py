@@ -99,10 +99,13 @@ class _Layout:
     to_args: Callable[[Message], tuple]
     from_args: Callable[[int, tuple], Message]
     problem: Callable[[Message], str | None]
+    # Derived once: the decoder reads them per frame, and an IntEnum hashes slowly.
+    code: int = field(init=False)
+    decoded_bytes: int = field(init=False)
 
-    @property
-    def decoded_bytes(self) -> int:
-        return HEADER_BYTES + self.payload.size + CRC_BYTES
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "code", int(self.msg_type))
+        object.__setattr__(self, "decoded_bytes", HEADER_BYTES + self.payload.size + CRC_BYTES)
 
 
 _RANGE_OK = frozenset(range(MIN_RANGE_MM, MAX_RANGE_MM + 1)) | {NO_ECHO_MM}
@@ -161,7 +164,7 @@ def _status_problem(m: DeviceStatus) -> str | None:
 
 _N = NUM_SENSORS
 _LAYOUTS: dict[int, _Layout] = {
-    layout.msg_type: layout
+    layout.code: layout
     for layout in (
         _Layout(
             MsgType.SENSOR_RANGES,
@@ -520,7 +523,7 @@ class FrameDecoder:
         if type(result) is tuple:
             self._reject(*result, part)
             return None
-        msg_type = _BY_CLASS[type(result)].msg_type
+        msg_type = _BY_CLASS[type(result)].code
         last = self._last_seq.get(msg_type)
         if last is not None:
             gap = (result.seq - last - 1) & 0xFF
