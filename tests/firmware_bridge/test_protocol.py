@@ -53,9 +53,12 @@ SENSOR = SensorFrame(
 )
 
 
+def _as_fields(fields: dict) -> dict:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}
+
+
 def vector_message(vector: dict) -> object:
-    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in vector["fields"].items()}
-    return CLASSES[vector["type"]](**fields)
+    return CLASSES[vector["type"]](**_as_fields(vector["fields"]))
 
 
 def crc16_bitwise(data: bytes) -> int:
@@ -127,6 +130,20 @@ def test_invalid_vector_is_dropped_and_counted_under_its_reason(vector: dict) ->
     assert decoder.last_reject.startswith(vector["reject"])
     with pytest.raises(ProtocolError, match=vector["reject"]):
         decode_frame(frame)
+
+
+@pytest.mark.parametrize("vector", VECTORS["streams"], ids=lambda v: v["name"])
+def test_stream_vector_gives_its_messages_and_counters_fed_whole_or_bytewise(vector: dict) -> None:
+    stream = bytes.fromhex(vector["stream_hex"])
+    expected = [CLASSES[m["type"]](**_as_fields(m["fields"])) for m in vector["messages"]]
+    for chunk in (len(stream), 1):
+        decoder = FrameDecoder()
+        got = []
+        for i in range(0, len(stream), chunk):
+            got += decoder.feed(stream[i : i + chunk])
+        assert got == expected
+        assert decoder.stats.to_dict() == vector["stats"]
+        assert decoder.buffered_bytes == vector["buffered_bytes"]
 
 
 def test_every_reject_reason_has_a_vector() -> None:
@@ -255,6 +272,13 @@ def test_decoder_accepts_no_1_or_2_bit_error_anywhere_on_the_wire() -> None:
         for bits in itertools.combinations(range(len(frame) * 8), k):
             got = FrameDecoder().feed(_flip(frame, bits) + b"\x00")
             assert got == [], bits
+
+
+@pytest.mark.parametrize("vector", VECTORS["valid"], ids=lambda v: v["name"])
+def test_no_single_bit_flip_of_any_vector_is_accepted(vector: dict) -> None:
+    frame = bytes.fromhex(vector["frame_hex"])
+    for bit in range(len(frame) * 8):
+        assert FrameDecoder().feed(_flip(frame, (bit,)) + b"\x00") == [], bit
 
 
 def test_seq_gaps_are_counted_per_message_type() -> None:
