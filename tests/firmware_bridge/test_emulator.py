@@ -1,0 +1,568 @@
+"""The device emulator end to end: a host on the real pty / CAN bus talks to it as to firmware.
+
+In-process tests run the emulator in a thread and a small host (pyserial and
+the real FrameDecoder, or python-can and the real CAN codec) in the test; the
+CLI tests start ``echodrive emulate`` as a subprocess and always kill it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import serial
+from echodrive.firmware_bridge.emulator import (
+    FIRING_GROUPS,
+    MIN_CROSSTALK_GAP_S,
+    SLOT_S,
+    DeviceEmulator,
+    DriveModel,
+    EmulatorConfig,
+    LinkKind,
+    Mode,
+    sweep_from_obs,
+)
+from echodrive.firmware_bridge.faults import parse_fault_spec
+from echodrive.firmware_bridge.messages import (
+    NO_ECHO_MM,
+    DeviceStatus,
+    FaultFlags,
+    MotorCommand,
+    SensorFrame,
+    WatchdogState,
+)
+from echodrive.firmware_bridge.protocol import FrameDecoder, encode
+from echodrive.sim import ACTION_TWIST, CONTROL_PERIOD_S, UrbanEnv
+from echodrive.sim.baselines import POLICIES
+
+from echodrive.layout import DEFAULT_DUTY_PERMILLE, NO_ECHO_M, Action
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def to_metres(frame: SensorFrame) -> np.ndarray:
+    """The runtime's conversion: float32(mm / 1000), no-echo -> NO_ECHO_M."""
+    return np.array(
+        [NO_ECHO_M if mm == NO_ECHO_MM else mm / 1000.0 for mm in frame.ranges_mm],
+        dtype=np.float32,
+    )
+
+
+class Host:
+    """A minimal car computer on the emulator's pty: pyserial plus the real decoder."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self.port = serial.Serial(path, 115200, timeout=0.02)
+        self.decoder = FrameDecoder()
+        self.statuses: list[DeviceStatus] = []
+        self.frames: list[tuple[float, SensorFrame]] = []  # (arrival [monotonic s], frame)
+        self._seq = 0
+        self._queue: list[SensorFrame] = []
+
+    def recv(self, timeout_s: float) -> SensorFrame | None:
+        deadline = time.monotonic() + timeout_s
+        while not self._queue and time.monotonic() < deadline:
+            data = self.port.read(max(1, self.port.in_waiting))
+            now = time.monotonic()
+            for m in self.decoder.feed(data):
+                if type(m) is SensorFrame:
+                    self.frames.append((now, m))
+                    self._queue.append(m)
+                elif type(m) is DeviceStatus:
+                    self.statuses.append(m)
+        return self._queue.pop(0) if self._queue else None
+
+    def answer(self, frame: SensorFrame, action: Action = Action.FORWARD) -> float:
+        left, right = DEFAULT_DUTY_PERMILLE[action]
+        self.port.write(encode(MotorCommand(int(action), left, right, frame.seq, self._seq)))
+        self._seq = (self._seq + 1) & 0xFF
+        return time.monotonic()
+
+    def drive(self, emu: DeviceEmulator, policy=None, timeout_s: float = 60.0) -> None:
+        """Answer every frame (FORWARD, or ``policy(ranges)``) until the emulator finishes."""
+        deadline = time.monotonic() + timeout_s
+        while not emu.finished.is_set() and time.monotonic() < deadline:
+            frame = self.recv(0.05)
+            if frame is not None:
+                self.answer(frame, Action.FORWARD if policy is None else policy(to_metres(frame)))
+        assert emu.finished.is_set(), "emulator did not finish its episodes"
+
+    def drain(self, quiet_s: float = 0.2, max_s: float = 3.0) -> None:
+        """Read until the line is quiet for ``quiet_s`` (at most ``max_s``)."""
+        deadline = time.monotonic() + max_s
+        while self.recv(quiet_s) is not None and time.monotonic() < deadline:
+            pass
+        self._queue.clear()
+
+    def close(self) -> None:
+        self.port.close()
+
+
+@contextlib.contextmanager
+def running(config: EmulatorConfig):
+    emu = DeviceEmulator(config)
+    emu.start()
+    try:
+        yield emu
+    finally:
+        emu.stop()
+
+
+@contextlib.contextmanager
+def session(config: EmulatorConfig):
+    """An emulator with a host that opened the port before the device sent anything
+    (pyserial flushes input on open, which would eat the first frames)."""
+    emu = DeviceEmulator(config)
+    try:
+        host = Host(emu.path)
+        try:
+            emu.start()
+            yield emu, host
+        finally:
+            host.close()
+    finally:
+        emu.stop()
+
+
+def forward_rollout(seed: int, max_steps: int) -> list[np.ndarray]:
+    """Pure simulation, FORWARD every step: the observation before each step."""
+    env = UrbanEnv(max_steps=max_steps)
+    obs, _ = env.reset(seed=seed)
+    seen = [obs]
+    while True:
+        obs, _, terminated, truncated, _ = env.step(Action.FORWARD)
+        if terminated or truncated:
+            return seen
+        seen.append(obs)
+
+
+# ---------------------------------------------------------------- models
+
+
+def test_default_duties_give_the_sim_twist_bitwise():
+    model = DriveModel.calibrated(ACTION_TWIST)
+    for action in Action:
+        v, omega = model.twist(*DEFAULT_DUTY_PERMILLE[action])
+        want = ACTION_TWIST[action]
+        assert np.float64(v).tobytes() == np.float64(want[0]).tobytes(), action
+        assert np.float64(omega).tobytes() == np.float64(want[1]).tobytes(), action
+
+
+def test_other_duties_give_a_continuous_differential_twist():
+    model = DriveModel.calibrated(ACTION_TWIST)
+    v_ref, w_ref = ACTION_TWIST[Action.LEFT]
+    assert model.twist(400, 600) == pytest.approx((v_ref, w_ref / 2))
+    assert model.twist(1000, 1000) == pytest.approx((2 * v_ref, 0.0))
+    assert model.twist(-500, -500) == pytest.approx((-v_ref, 0.0))
+    assert model.twist(-200, 200) == pytest.approx((0.0, w_ref))
+
+
+def test_stepping_by_duty_follows_the_action_trajectory_exactly():
+    model = DriveModel.calibrated(ACTION_TWIST)
+    by_action, by_duty = UrbanEnv(), UrbanEnv()
+    _a, _ = by_action.reset(seed=5)
+    _b, _ = by_duty.reset(seed=5)
+    actions = np.random.default_rng(0).integers(0, 4, size=60)
+    for act in actions:
+        ra = by_action.step(int(act))
+        rb = by_duty.step_twist(*model.twist(*DEFAULT_DUTY_PERMILLE[act]))
+        assert ra[0].tobytes() == rb[0].tobytes() and ra[1:4] == rb[1:4]
+        if ra[2] or ra[3]:
+            break
+
+
+def test_every_sim_reading_survives_the_wire_bit_for_bit():
+    cms = np.arange(2, 400)
+    obs = np.concatenate([(cms / 100.0).astype(np.float32), [np.float32(NO_ECHO_M)]])
+    for chunk in np.array_split(obs, len(obs) // 7 + 1):
+        chunk = np.resize(chunk, 7).astype(np.float32)
+        ranges, status = sweep_from_obs(chunk)
+        frame = SensorFrame(tuple(ranges), tuple(status), 0)
+        assert to_metres(frame).tobytes() == chunk.tobytes()
+        for r, s, x in zip(ranges, status, chunk, strict=True):
+            assert (r == NO_ECHO_MM) == (x == NO_ECHO_M) == bool(s)
+
+
+def test_firing_schedule_keeps_neighbours_29ms_apart():
+    slot_of = {i: k for k, group in enumerate(FIRING_GROUPS) for i in group}
+    assert sorted(slot_of) == list(range(7))
+    assert SLOT_S * len(FIRING_GROUPS) == pytest.approx(CONTROL_PERIOD_S)
+    for i in range(6):
+        gap_slots = (slot_of[i + 1] - slot_of[i]) % len(FIRING_GROUPS)
+        assert min(gap_slots, len(FIRING_GROUPS) - gap_slots) >= 1
+    assert SLOT_S >= MIN_CROSSTALK_GAP_S
+
+
+def test_bad_config_values_are_config_errors():
+    from echodrive.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="watchdog_frames"):
+        EmulatorConfig(watchdog_frames=0)
+    with pytest.raises(ConfigError, match="can-virtual link needs port"):
+        EmulatorConfig(link_kind=LinkKind.CAN_VIRTUAL)
+
+
+# ---------------------------------------------------------------- lockstep
+
+
+def _rule_run(seed: int) -> tuple[list[dict], list[bytes]]:
+    rule = POLICIES["rule"]
+    rng = np.random.default_rng(0)
+
+    def policy(ranges: np.ndarray) -> Action:
+        return Action(int(rule(ranges[None, :], rng)[0]))
+
+    cfg = EmulatorConfig(seed=seed, episodes=3, max_steps=120)
+    with session(cfg) as (emu, host):
+        host.drive(emu, policy)
+        summary = emu.summary()
+        return summary["episodes"], [f.ranges_mm.__repr__().encode() for _, f in host.frames]
+
+
+def test_lockstep_equals_pure_simulation_and_is_deterministic():
+    episodes, frames = _rule_run(seed=11)
+    rule = POLICIES["rule"]
+    rng = np.random.default_rng(0)
+    for k, ep in enumerate(episodes):
+        env = UrbanEnv(max_steps=120)
+        obs, _ = env.reset(seed=11 + k)
+        steps = 0
+        while True:
+            obs, _, terminated, truncated, info = env.step(int(rule(obs[None, :], rng)[0]))
+            steps += 1
+            if terminated or truncated:
+                break
+        outcome = {None: "tp", "obstacle": "fp", "border": "fn"}[
+            info["collision"] if terminated else None
+        ]
+        assert ep == {
+            "seed": 11 + k,
+            "outcome": outcome,
+            "steps": steps,
+            "distance_m": info["distance_m"],
+        }
+    assert _rule_run(seed=11) == (episodes, frames)
+
+
+def test_lockstep_watchdog_trips_after_n_missed_commands_and_rearms():
+    cfg = EmulatorConfig(watchdog_frames=3, reply_timeout_s=0.2)
+    with session(cfg) as (emu, host):
+        for _ in range(5):
+            host.answer(host.recv(10.0))
+        deadline = time.monotonic() + 10
+        while emu.summary()["watchdog"]["trip_count"] == 0 and time.monotonic() < deadline:
+            host.recv(0.02)  # read but never answer
+        host.drain(0.1)
+        summary = emu.summary()
+        trips = summary["watchdog"]["trips"]
+        assert len(trips) == 1
+        assert trips[0]["frame"] == 5 + 3  # 5 answered, then the 3rd unanswered frame
+        assert trips[0]["latency_s"] >= 3 * 0.2
+        tripped = [s for s in host.statuses if s.watchdog == WatchdogState.TRIPPED]
+        assert tripped and tripped[0].fault_flags & FaultFlags.WATCHDOG_TRIPPED
+        host.answer(host.recv(5.0))
+        host.recv(1.0)
+        assert host.statuses[-1].watchdog == WatchdogState.ARMED
+        assert emu.watchdog.state is WatchdogState.ARMED
+
+
+# ---------------------------------------------------------------- realtime
+
+
+def test_realtime_sweeps_at_10hz_and_watchdog_stops_motors_after_250ms():
+    cfg = EmulatorConfig(mode=Mode.REALTIME)
+    with session(cfg) as (emu, host):
+        t_end = time.monotonic() + 0.6
+        while time.monotonic() < t_end:
+            frame = host.recv(0.2)
+            if frame is not None:
+                last = host.answer(frame)
+        while time.monotonic() < last + 0.7:
+            host.recv(0.05)
+        summary = emu.summary()
+    trips = summary["watchdog"]["trips"]
+    assert len(trips) == 1
+    assert 0.25 <= trips[0]["latency_s"] < 0.45
+    assert emu._duty == (0, 0)
+    assert any(s.watchdog == WatchdogState.TRIPPED for s in host.statuses)
+    gaps = np.diff([t for t, _ in host.frames])
+    assert 0.08 < float(np.median(gaps)) < 0.13  # one sweep per control period
+
+
+# ---------------------------------------------------------------- faults
+
+
+def _faulty_forward_run(spec: str, seed: int = 0, max_steps: int = 1000, **kw):
+    cfg = EmulatorConfig(
+        seed=seed, episodes=1, max_steps=max_steps, faults=parse_fault_spec(spec),
+        reply_timeout_s=0.02, **kw,
+    )  # fmt: skip
+    with session(cfg) as (emu, host):
+        host.drive(emu)
+        host.drain()
+        return emu.summary(), host
+
+
+def _check_frames_match_world(host: Host, truth: list[np.ndarray]) -> list[tuple[int, np.ndarray]]:
+    """(world step, ranges received) for every accepted frame; device time = world time."""
+    out = []
+    for _, frame in host.frames:
+        k = round(frame.device_time_us / (CONTROL_PERIOD_S * 1e6))
+        out.append((k, to_metres(frame)))
+    assert {k for k, _ in out} == set(range(len(truth)))
+    return out
+
+
+@pytest.mark.parametrize(
+    "spec", ["drop=0.01", "flip=0.002", "burst=0.1:5", "drop=0.004,flip=0.001,burst=0.03:3"]
+)
+def test_byte_faults_are_detected_by_the_host_exactly(spec):
+    truth = forward_rollout(0, 1000)
+    summary, host = _faulty_forward_run(spec)
+    injected = summary["faults_injected"]
+    sent = summary["frames"]["sensor_frames_sent"] + summary["frames"]["status_frames_sent"]
+    stats = host.decoder.stats
+    assert injected["frames_corrupted"] + injected["bursts"] > 0
+    assert stats.frames_ok == sent - injected["frames_undeliverable"]
+    assert stats.frames_dropped > 0
+    assert summary["frames"]["lost_exchanges"] > 0
+    for k, ranges in _check_frames_match_world(host, truth):
+        assert ranges.tobytes() == truth[k].tobytes(), "a corrupted frame was accepted"
+    assert summary["episodes"][0]["steps"] == len(truth)  # faults never change the world
+
+
+def test_stuck_sensor_is_seen_by_the_host_as_injected():
+    truth = forward_rollout(0, 1000)
+    summary, host = _faulty_forward_run("stuck=4:30f")
+    injected = summary["faults_injected"]
+    received = _check_frames_match_world(host, truth)
+    assert len(received) == summary["frames"]["sensor_frames_sent"]  # nothing lost
+    assert all(r[4] == truth[k][4] for k, r in received[:30])
+    stuck = {float(r[4]) for _, r in received[30:]}
+    assert len(stuck) == 1
+    differing = sum(r[4] != truth[k][4] for k, r in received[30:])
+    assert injected["stuck_readings"] == len(received) - 30
+    assert injected["stuck_readings_differing"] == differing > 0
+
+
+def test_noecho_count_matches_the_host_exactly():
+    truth = forward_rollout(0, 1000)
+    summary, host = _faulty_forward_run("noecho=0.05")
+    seen = sum(
+        int(np.sum((r != truth[k]) & (r == NO_ECHO_M)))
+        for k, r in _check_frames_match_world(host, truth)
+    )
+    assert seen == summary["faults_injected"]["noecho_readings"] > 0
+
+
+def test_delay_shows_up_as_latency_at_the_host():
+    cfg = EmulatorConfig(faults=parse_fault_spec("delay=30:5"))
+    with session(cfg) as (emu, host):
+        host.recv(10.0)
+        frame = host.frames[-1][1]
+        waits = []
+        for _ in range(8):
+            sent = host.answer(frame)
+            frame = host.recv(2.0)
+            waits.append(host.frames[-1][0] - sent)
+        injected = emu.summary()["faults_injected"]
+    assert min(waits) >= 0.025
+    assert injected["frames_delayed"] >= 9
+
+
+def test_stall_freezes_the_device_for_its_duration():
+    summary, host = _faulty_forward_run("stall=20f:0.4", max_steps=40)
+    gaps = np.diff([t for t, _ in host.frames])
+    assert float(np.max(gaps)) >= 0.38
+    events = summary["faults_injected"]["stall_events"]
+    assert len(events) == 1 and events[0]["frame"] == 20 and events[0]["duration_s"] == 0.4
+
+
+def test_rx_faults_are_reported_in_device_status():
+    summary, host = _faulty_forward_run("rxflip=0.01", max_steps=200, status_every_frames=10)
+    bad = summary["bad_frames_received"]
+    assert summary["faults_injected"]["rx_bits_flipped"] > 0
+    assert bad["crc_errors"] + bad["framing_errors"] > 0
+    assert max(s.crc_errors + s.framing_errors for s in host.statuses) > 0
+
+
+def test_disconnect_removes_the_port_and_recreates_it_at_the_same_path():
+    cfg = EmulatorConfig(faults=parse_fault_spec("disconnect_at=10f:0.6"), reply_timeout_s=0.02)
+    with running(cfg) as emu:
+        path = emu.path
+        host = Host(path)
+        try:
+            with pytest.raises(serial.SerialException):
+                while True:
+                    frame = host.recv(0.1)
+                    if frame is not None:
+                        host.answer(frame)
+        finally:
+            host.close()
+        assert not os.path.lexists(path)  # gone while "unplugged"
+        deadline = time.monotonic() + 5
+        while not os.path.lexists(path) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert os.path.realpath(path).startswith("/dev/pts/")
+        host = Host(path)
+        try:
+            for _ in range(5):
+                host.answer(host.recv(5.0))
+        finally:
+            host.close()
+        summary = emu.summary()
+    events = summary["faults_injected"]["disconnect_events"]
+    assert len(events) == 1 and events[0]["frame"] == 10
+    assert summary["frames"]["world_steps"] > 10  # it drove on after the return
+    assert not os.path.lexists(path)  # removed at close
+
+
+# ---------------------------------------------------------------- CAN
+
+
+def test_can_virtual_lockstep_matches_simulation_and_detects_flips():
+    import can
+    from echodrive.firmware_bridge.can_codec import CanDecoder, CanEncoder, Node
+
+    truth = forward_rollout(0, 1000)
+    cfg = EmulatorConfig(
+        link_kind=LinkKind.CAN_VIRTUAL, port="emu-test", episodes=1,
+        faults=parse_fault_spec("flip=0.002"), reply_timeout_s=0.02,
+    )  # fmt: skip
+    bus = can.Bus(interface="virtual", channel="emu-test")
+    encoder, decoder = CanEncoder(Node.HOST), CanDecoder(Node.HOST)
+    seq = 0
+    try:
+        with running(cfg) as emu:
+            deadline = time.monotonic() + 60
+            while not emu.finished.is_set() and time.monotonic() < deadline:
+                frame = bus.recv(0.05)
+                m = decoder.feed(frame) if frame is not None else None
+                if type(m) is SensorFrame:
+                    k = round(m.device_time_us / 1e5)
+                    assert to_metres(m).tobytes() == truth[k].tobytes()
+                    for f in encoder.encode(MotorCommand(0, 500, 500, m.seq, seq)):
+                        bus.send(f)
+                    seq = (seq + 1) & 0xFF
+            summary = emu.summary()
+    finally:
+        bus.shutdown()
+    assert summary["episodes"][0]["steps"] == len(truth)
+    assert decoder.stats.crc_errors == summary["faults_injected"]["frames_corrupted"] > 0
+
+
+# ---------------------------------------------------------------- the CLI
+
+
+def _start_cli(*args: str, tmp_path: Path) -> subprocess.Popen:
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
+    return subprocess.Popen(
+        [sys.executable, "-m", "echodrive", "emulate", *args],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
+    )  # fmt: skip
+
+
+def _first_line(proc: subprocess.Popen, timeout_s: float = 60.0) -> str:
+    ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
+    assert ready, "no first line from echodrive emulate"
+    return proc.stdout.readline().strip()
+
+
+def _kill(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait(10)
+
+
+def test_cli_prints_the_path_first_and_exits_0_on_sigterm_with_a_summary(tmp_path):
+    summary_path = tmp_path / "summary.json"
+    proc = _start_cli("--seed", "3", "--summary", str(summary_path), tmp_path=tmp_path)
+    try:
+        kind, path = _first_line(proc).split(" ", 1)
+        assert kind == "serial" and os.path.realpath(path).startswith("/dev/pts/")
+        host = Host(path)
+        try:
+            for _ in range(20):
+                host.answer(host.recv(10.0))
+        finally:
+            host.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(20) == 0, proc.stderr.read()
+    finally:
+        _kill(proc)
+    summary = json.loads(summary_path.read_text())
+    assert summary["seed"] == 3 and summary["frames"]["commands_applied"] >= 20
+    for key in ("episodes", "tp", "fp", "fn", "f1", "faults_injected", "watchdog", "frames"):
+        assert key in summary
+    assert not os.path.lexists(path)
+
+
+def test_cli_exits_0_by_itself_after_its_episodes(tmp_path):
+    summary_path = tmp_path / "s.json"
+    proc = _start_cli(
+        "--episodes", "2", "--max-steps", "15", "--seed", "7", "--summary", str(summary_path),
+        tmp_path=tmp_path,
+    )  # fmt: skip
+    try:
+        path = _first_line(proc).split(" ", 1)[1]
+        host = Host(path)
+        try:
+            while proc.poll() is None:
+                frame = host.recv(0.1)
+                if frame is not None:
+                    host.answer(frame)
+        except serial.SerialException:
+            pass  # the port went away as the emulator exited
+        finally:
+            host.close()
+        assert proc.wait(20) == 0
+    finally:
+        _kill(proc)
+    episodes = json.loads(summary_path.read_text())["episodes"]
+    assert [e["seed"] for e in episodes] == [7, 8]
+
+
+def test_cli_slcan_serves_a_python_can_host(tmp_path):
+    import can
+    from echodrive.firmware_bridge.can_codec import CanDecoder, CanEncoder, Node
+
+    summary_path = tmp_path / "s.json"
+    proc = _start_cli("--link-kind", "can", "--episodes", "1", "--max-steps", "10",
+                      "--summary", str(summary_path), tmp_path=tmp_path)  # fmt: skip
+    try:
+        kind, path = _first_line(proc).split(" ", 1)
+        assert kind == "can-slcan"
+        bus = can.Bus(interface="slcan", channel=path, bitrate=500_000)
+        encoder, decoder = CanEncoder(Node.HOST), CanDecoder(Node.HOST)
+        answered, seq = 0, 0
+        try:
+            deadline = time.monotonic() + 30
+            while proc.poll() is None and time.monotonic() < deadline:
+                with contextlib.suppress(can.CanOperationError):
+                    frame = bus.recv(0.1)
+                    m = decoder.feed(frame) if frame is not None else None
+                    if type(m) is SensorFrame:
+                        for f in encoder.encode(MotorCommand(0, 500, 500, m.seq, seq)):
+                            bus.send(f)
+                        seq, answered = (seq + 1) & 0xFF, answered + 1
+        finally:
+            with contextlib.suppress(Exception):
+                bus.shutdown()
+        assert proc.wait(20) == 0
+    finally:
+        _kill(proc)
+    summary = json.loads(summary_path.read_text())
+    # Answers that arrive after the device gave up on a frame are counted as stale.
+    assert summary["frames"]["commands_applied"] == 10
+    assert answered == 10 + summary["frames"]["stale_commands"]
+    assert summary["episodes"][0]["outcome"] == "tp"
