@@ -312,7 +312,7 @@ class ControlLoop:
 
     def _count_frame(self, seq: int) -> None:
         self.stats.frames_received += 1
-        if self._last_seq is not None:
+        if self._last_seq is not None and seq != self._last_seq:  # a repeat loses nothing
             self.stats.frames_lost += (seq - self._last_seq - 1) % 256
         self._last_seq = seq
 

@@ -1,20 +1,32 @@
-"""The control loop against an in-test fake link: answering, validation, watchdog, reconnect.
+"""The on-car runtime: the control loop's rules, then whole runs against real devices.
 
-Whole-process runs against the device emulator (pty and CAN) are in
-test_runtime_emulator.py; these tests drive ``ControlLoop`` directly so each
-rule is checked on its own, deterministically.
+The first half drives ``ControlLoop`` with an in-test fake link so each rule
+(answering, validation, watchdog, reconnect, STOP on crash) is checked on its
+own. The second half runs ``echodrive run`` as a process against the device
+emulator over a pty (serial and slcan CAN) and in-process over
+``can:virtual``, against a minimal in-test device on a pty (signals), and
+with every kind of bad input.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import json
+import os
+import select
+import signal
 import subprocess
 import sys
 import threading
 import time
+import tty
+from pathlib import Path
 
 import numpy as np
 import pytest
 from echodrive.deploy.carconfig import CarConfig, MotorConfig, RuntimeTiming
+from echodrive.deploy.policy import load_policy
 from echodrive.deploy.runtime import (
     ControlLoop,
     FrameFault,
@@ -24,6 +36,7 @@ from echodrive.deploy.runtime import (
 )
 from echodrive.deploy.telemetry import TelemetryWriter, read_telemetry, summarize
 from echodrive.firmware_bridge.messages import NO_ECHO_MM, MotorCommand, SensorFrame, SensorStatus
+from echodrive.firmware_bridge.protocol import FrameDecoder, encode
 
 from echodrive.errors import LinkError
 from echodrive.layout import NO_ECHO_M, Action
@@ -282,3 +295,364 @@ def test_runtime_path_imports_no_torch_pygame_gymnasium_or_numba():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+# -- whole runs against real links ---------------------------------------------------
+
+ENV = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
+PROC_TIMEOUT_S = 90.0  # [s] generous: two shared CPU cores, numba may compile
+
+
+def echodrive(*args: str) -> list[str]:
+    return [sys.executable, "-m", "echodrive", *map(str, args)]
+
+
+def _build(tmp: Path, algo: str, name: str) -> Path:
+    run_dir, out = tmp / f"{algo}-run", tmp / f"{algo}-export"
+    for cmd in (
+        echodrive("train", "--algo", algo, "--iterations", 20, "--seed", 0, "--out", run_dir),
+        echodrive("export", run_dir, "--out", out),
+    ):
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=ENV)
+        assert done.returncode == 0, done.stderr
+    return out / name
+
+
+@pytest.fixture(scope="session")
+def table_model(tmp_path_factory) -> Path:
+    """A Q-learning table through the real CLI (train 20 iterations, export)."""
+    return _build(tmp_path_factory.mktemp("table"), "q-learning", "qtable.npz")
+
+
+@contextlib.contextmanager
+def emulator(tmp_path: Path, *args: str):
+    """``echodrive emulate`` in lockstep; yields (link URL, summary path); always stopped."""
+    summary = tmp_path / "emulator.json"
+    cmd = echodrive("emulate", "--mode", "lockstep", "--summary", summary, *args)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV)
+    try:
+        ready, _, _ = select.select([proc.stdout], [], [], PROC_TIMEOUT_S)
+        assert ready, "the emulator announced no port"
+        kind, _, path = proc.stdout.readline().decode().strip().partition(" ")
+        assert path, proc.stderr.read().decode()
+        yield ("serial:" if kind == "serial" else "can:slcan:") + path, summary
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+def run_cli(*args, timeout: float = PROC_TIMEOUT_S) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        echodrive("run", *args), capture_output=True, text=True, timeout=timeout, env=ENV
+    )
+
+
+@pytest.mark.parametrize("link_kind", ["serial", "can"])
+def test_normal_run_against_the_emulator_on_a_pty(link_kind, table_model, tmp_path):
+    tel, summ = tmp_path / "t.jsonl", tmp_path / "s.json"
+    with emulator(tmp_path, "--link-kind", link_kind, "--seed", "3") as (url, emu_summary):
+        out = run_cli("--model", table_model, "--link", url, "--max-steps", 300,
+                      "--telemetry", tel, "--summary", summ)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    s = json.loads(summ.read_text())
+    assert (s["stop_reason"], s["cycles"], s["frames_invalid"]) == ("max_steps", 300, 0)
+    assert s["reconnects"] == [] and s["crc_errors"] == 0
+    emu = json.loads(emu_summary.read_text())["frames"]
+    # Every command sent arrived; each that answered the frame in hand moved the world.
+    assert emu["commands_received"] == s["cycles"] + s["stops_sent"]
+    assert emu["world_steps"] == emu["commands_applied"] >= 300 - emu["stale_commands"]
+    run = read_telemetry(tel).runs[0]
+    assert len(run.t_s) == 300
+    policy = load_policy(table_model)
+    assert run.actions.tolist() == policy.act_batch(run.ranges_m).tolist()
+    np.testing.assert_allclose(run.q_values, policy.q_values_batch(run.ranges_m), rtol=1e-6)
+    # ... and the CLI summarises and plots what was recorded.
+    png = tmp_path / "t.png"
+    text = subprocess.run(
+        echodrive("telemetry", "summarize", tel, "--plot", png),
+        capture_output=True, text=True, timeout=PROC_TIMEOUT_S, env=ENV,
+    )  # fmt: skip
+    assert text.returncode == 0, text.stderr
+    assert "cycles           300" in text.stdout
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    js = subprocess.run(
+        echodrive("telemetry", "summarize", tel, "--json"),
+        capture_output=True, text=True, timeout=PROC_TIMEOUT_S, env=ENV,
+    )  # fmt: skip
+    (summary,) = json.loads(js.stdout)
+    assert summary["cycles"] == 300 and summary["end"]["stop_reason"] == "max_steps"
+
+
+def test_normal_run_over_can_virtual_in_process(table_model):
+    from echodrive.firmware_bridge.emulator import DeviceEmulator, EmulatorConfig, LinkKind
+    from echodrive.firmware_bridge.link import open_link
+
+    channel = f"runtime-{os.getpid()}"
+    emu = DeviceEmulator(EmulatorConfig(link_kind=LinkKind.CAN_VIRTUAL, port=channel, seed=1))
+    emu.start()
+    try:
+        loop = ControlLoop(
+            load_policy(table_model), f"can:virtual:{channel}", CarConfig(), open_link
+        )
+        with loop:
+            assert loop.run(threading.Event(), RunLimits(max_steps=200)) is StopReason.MAX_STEPS
+    finally:
+        emu_summary = emu.stop()
+    assert emu_summary["frames"]["commands_applied"] == 200
+    assert loop.stats.frames_invalid == 0 and loop.stats.watchdog_trips == []
+
+
+def test_watchdog_stops_the_car_while_the_emulator_stalls(table_model, tmp_path):
+    tel, summ = tmp_path / "t.jsonl", tmp_path / "s.json"
+    with emulator(tmp_path, "--faults", "stall=50f:0.6") as (url, _):
+        out = run_cli("--model", table_model, "--link", url, "--max-steps", 150,
+                      "--telemetry", tel, "--summary", summ)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    s = json.loads(summ.read_text())
+    trip = max(s["watchdog_trips"], key=lambda t: t["stopped_s"])  # a loaded CI box may add more
+    assert trip["silent_s"] >= 0.2 and not trip["link_down"]
+    assert 0.2 <= trip["stopped_s"] <= 1.5  # stall 0.6 s minus the 0.2 s before tripping
+    assert s["stops_sent"] >= 2  # the watchdog's STOP(s), then the shutdown STOP
+    assert s["cycles"] == 150
+    assert "watchdog: no valid sensor frame" in out.stderr
+    kinds = [e["kind"] for e in read_telemetry(tel).runs[0].events]
+    assert kinds.index("watchdog_trip") < kinds.index("watchdog_clear")
+
+
+def test_reconnects_within_a_second_after_the_port_returns(table_model, tmp_path):
+    summ = tmp_path / "s.json"
+    down_s = 0.5
+    with emulator(tmp_path, "--faults", f"disconnect_at=60f:{down_s}") as (url, _):
+        out = run_cli("--model", table_model, "--link", url, "--max-steps", 200, "--summary", summ)
+    assert out.returncode == 0, out.stderr
+    s = json.loads(summ.read_text())
+    (rec,) = s["reconnects"]
+    assert rec["attempts"] >= 2
+    assert down_s * 0.8 <= rec["duration_s"] <= down_s + 1.0
+    assert s["cycles"] == 200
+    assert "link lost" in out.stderr and "reconnected" in out.stderr
+
+
+# -- signals, against a minimal device on a pty ---------------------------------------
+
+
+class PtyDevice:
+    """The smallest honest device: sensor frames out, motor commands in, over a pty."""
+
+    def __init__(self) -> None:
+        self.master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        self.path = os.ttyname(self._slave)
+        self.decoder = FrameDecoder()
+        self.commands: list[MotorCommand] = []
+
+    def send_frame(self, seq: int) -> None:
+        os.write(self.master, encode(frame(seq)))
+
+    def read(self, timeout_s: float) -> None:
+        ready, _, _ = select.select([self.master], [], [], timeout_s)
+        if ready:
+            try:
+                data = os.read(self.master, 4096)
+            except OSError:
+                return
+            msgs = self.decoder.feed(data)
+            self.commands += [m for m in msgs if isinstance(m, MotorCommand)]
+
+    def drive(self, cycles: int, timeout_s: float = PROC_TIMEOUT_S) -> None:
+        """Offer frames (a fresh seq every 100 ms, as firmware would) until ``cycles`` are answered."""
+        deadline = time.monotonic() + timeout_s
+        seq = answered = 0
+        while answered < cycles:
+            assert time.monotonic() < deadline, "the runtime never answered"
+            self.send_frame(seq)
+            first, until = len(self.commands), time.monotonic() + 0.1
+            while time.monotonic() < until and not self._answered(seq, first):
+                self.read(until - time.monotonic())
+            answered += self._answered(seq, first)
+            seq = (seq + 1) % 256
+
+    def _answered(self, seq: int, first: int) -> bool:
+        return any(c.answers_seq == seq for c in self.commands[first:])
+
+    def close(self) -> None:
+        for fd in (self.master, self._slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_signal_sends_stop_flushes_telemetry_and_exits_0(signum, table_model, tmp_path):
+    device = PtyDevice()
+    tel, summ = tmp_path / "t.jsonl", tmp_path / "s.json"
+    cmd = echodrive("run", "--model", table_model, "--link", f"serial:{device.path}",
+                    "--telemetry", tel, "--summary", summ)  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=ENV)
+    try:
+        device.drive(20)
+        proc.send_signal(signum)
+        code = proc.wait(timeout=10)
+        device.read(0.2)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stderr.close()
+        device.close()
+    assert code == 0
+    last = device.commands[-1]
+    assert last.action == Action.STOP and (last.left_permille, last.right_permille) == (0, 0)
+    s = json.loads(summ.read_text())
+    assert s["stop_reason"] == "requested" and s["cycles"] >= 20
+    run = read_telemetry(tel).runs[0]
+    assert len(run.t_s) == s["cycles"]
+    assert run.events[-1]["kind"] == "end"
+
+
+def test_car_without_the_training_stack_runs(table_model, tmp_path):
+    """``pip install echodrive`` on the Pi has no torch, pygame, gymnasium or numba."""
+    blocked = ("torch", "pygame", "gymnasium", "numba")
+    code = (
+        "import sys, importlib.abc\n"
+        f"BLOCKED = {blocked!r}\n"
+        "class Block(importlib.abc.MetaPathFinder):\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name.split('.')[0] in BLOCKED:\n"
+        "            raise ModuleNotFoundError(f'No module named {name!r}', name=name)\n"
+        "sys.meta_path.insert(0, Block())\n"
+        "from echodrive.cli import main\n"
+        "sys.exit(main(sys.argv[1:]))\n"
+    )
+    device = PtyDevice()
+    cmd = [sys.executable, "-c", code, "run", "--model", str(table_model),
+           "--link", f"serial:{device.path}", "--max-steps", "5"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=ENV)
+    try:
+        with contextlib.suppress(AssertionError):  # if it fails, exit code and stderr say why
+            device.drive(5, timeout_s=30)
+        code_ = proc.wait(timeout=30)
+        err = proc.stderr.read().decode()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stderr.close()
+        device.close()
+    assert code_ == 0, err
+    assert device.commands[-1].action == Action.STOP
+
+
+# -- bad input -------------------------------------------------------------------------
+
+
+def _assert_refused(out: subprocess.CompletedProcess, *needles: str) -> None:
+    assert out.returncode == 2, out.stderr
+    assert "Traceback" not in out.stderr
+    line = out.stderr.strip().splitlines()[-1]
+    assert line.startswith("echodrive: error: ")
+    for needle in needles:
+        assert needle in line, line
+
+
+def _bad_input_cases(tmp: Path, table_model: Path) -> dict[str, tuple[list, tuple[str, ...]]]:
+    corrupt = tmp / "corrupt.onnx"
+    corrupt.write_bytes(b"\x08\x07garbage" * 10)
+    truncated = tmp / "truncated.npz"
+    truncated.write_bytes(table_model.read_bytes()[:200])
+    wrong_angles = tmp / "angles.toml"
+    wrong_angles.write_text("[sensors]\nangles_deg = [-90, -60, -30, 0, 30, 60, 90]\n")
+    bad_field = tmp / "bad.toml"
+    bad_field.write_text("[motors.left]\ntrim = 7\n")
+    return {
+        "missing model": (["--model", tmp / "none.onnx"], ("none.onnx",)),
+        "corrupt model": (["--model", corrupt], ("corrupt.onnx",)),
+        "truncated table": (["--model", truncated], ("truncated.npz",)),
+        "layout mismatch": (
+            ["--model", table_model, "--config", wrong_angles],
+            ("sensor_angles_deg",),
+        ),
+        "bad config field": (
+            ["--model", table_model, "--config", bad_field],
+            ("motors.left.trim",),
+        ),
+    }
+
+
+def test_bad_model_or_config_exits_2_before_a_single_byte_is_sent(table_model, tmp_path):
+    device = PtyDevice()
+    try:
+        for name, (args, needles) in _bad_input_cases(tmp_path, table_model).items():
+            out = run_cli(*args, "--link", f"serial:{device.path}")
+            _assert_refused(out, *needles)
+            ready, _, _ = select.select([device.master], [], [], 0)
+            assert not ready, f"{name}: the runtime wrote to the port"
+    finally:
+        device.close()
+
+
+@pytest.mark.parametrize(
+    ("url", "needles"),
+    [
+        ("serial", ("link URL",)),
+        ("usb:/dev/ttyUSB0", ("unknown link kind",)),
+        ("serial:/dev/ttyUSB0?baud=fast", ("baud",)),
+        ("serial:/dev/echodrive-no-such-port", ("does not exist",)),
+    ],
+)
+def test_bad_link_exits_2_with_what_to_do(url, needles, table_model):
+    _assert_refused(run_cli("--model", table_model, "--link", url), *needles)
+
+
+def test_busy_port_exits_2(table_model):
+    import serial
+
+    device = PtyDevice()
+    holder = serial.Serial(device.path, exclusive=True)
+    try:
+        _assert_refused(run_cli("--model", table_model, "--link", f"serial:{device.path}"), "busy")
+    finally:
+        holder.close()
+        device.close()
+
+
+def test_permission_denied_says_add_the_user_to_dialout(table_model, monkeypatch, capsys):
+    """Root (CI) opens any port, so the kernel's EACCES is injected where pyserial raises it."""
+    import serial
+
+    from echodrive.cli import main
+
+    def denied(port, **kwargs):
+        raise serial.SerialException(
+            errno.EACCES, f"could not open port {port}: [Errno 13] Permission denied"
+        )
+
+    monkeypatch.setattr(serial, "serial_for_url", denied)
+    assert main(["run", "--model", str(table_model), "--link", "serial:/dev/ttyUSB0"]) == 2
+    err = capsys.readouterr().err
+    assert "dialout" in err and "usermod" in err
+
+
+def test_crash_in_the_cli_sends_stop_writes_the_summary_and_exits_1(tmp_path, monkeypatch):
+    import echodrive.deploy.policy
+    import echodrive.firmware_bridge.link
+
+    from echodrive.cli import main
+
+    policy = FakePolicy()
+    policy.crash_after = 3
+    port = FakePort([frame(i) for i in range(1, 10)])
+    monkeypatch.setattr(echodrive.deploy.policy, "load_policy", lambda *a, **k: policy)
+    monkeypatch.setattr(echodrive.firmware_bridge.link, "open_link", port)
+    summ = tmp_path / "s.json"
+    code = main(["run", "--model", "m", "--link", "can:virtual:x", "--summary", str(summ)])
+    assert code == 1
+    assert port.commands()[-1].action == Action.STOP
+    s = json.loads(summ.read_text())
+    assert s["stop_reason"] == "error" and "blew up" in s["error"]

@@ -1,0 +1,130 @@
+"""The whole-loop benchmark: `echodrive run` against `echodrive emulate` over a pty.
+
+Both run as separate processes, as on the car: the emulator in lockstep mode
+(one sensor frame per command, as fast as the link allows) and the runtime
+with ``--max-steps``. The figures come from the runtime's own ``--summary``
+(cycles, latency histogram, peak RSS) plus the launch time measured here, so
+``start_s`` includes interpreter start, imports, model load and port open.
+``echodrive bench runtime`` merges these keys into its JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from echodrive.errors import EchodriveError
+
+LOOP_STEPS = 5000  # commands per benchmark run
+ANNOUNCE_TIMEOUT_S = 60.0  # [s] for the emulator to print its port (numba may compile)
+RUN_TIMEOUT_S = 120.0  # [s] for the runtime to finish its steps
+TRAIN_TIMEOUT_S = 600.0  # [s] to build a model when none is given
+
+
+def _echodrive(*args: str) -> list[str]:
+    return [sys.executable, "-m", "echodrive", *args]
+
+
+def build_bench_model(folder: Path) -> Path:
+    """A tiny MLP-SARSA policy.onnx through the real CLI (train 20 iterations, export)."""
+    run_dir, out_dir = folder / "run", folder / "export"
+    for cmd in (
+        _echodrive("train", "--algo", "mlp-sarsa", "--iterations", "20", "--seed", "0",
+                   "--out", str(run_dir)),
+        _echodrive("export", str(run_dir), "--out", str(out_dir)),
+    ):  # fmt: skip
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=TRAIN_TIMEOUT_S)
+        if done.returncode != 0:
+            raise EchodriveError(f"building the bench model failed: {' '.join(cmd)}\n{done.stderr}")
+    return out_dir / "policy.onnx"
+
+
+def _announced_path(proc: subprocess.Popen, timeout_s: float) -> str:
+    """Read the emulator's first stdout line (``serial PATH``) within ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    line = b""
+    while not line.endswith(b"\n"):
+        remaining = deadline - time.monotonic()
+        ready, _, _ = select.select([proc.stdout], [], [], max(0.0, remaining))
+        if not ready:
+            raise EchodriveError(f"echodrive emulate printed no port within {timeout_s:g} s")
+        chunk = os.read(proc.stdout.fileno(), 256)
+        if not chunk:
+            raise EchodriveError(f"echodrive emulate exited early (code {proc.wait()})")
+        line += chunk
+    kind, _, path = line.decode().splitlines()[0].partition(" ")
+    if kind != "serial" or not path:
+        raise EchodriveError(f"unexpected emulator announcement {line!r}")
+    return path
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """SIGTERM, then SIGKILL if it has not exited within 5 s."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def run_loop_bench(model_path: str | None, *, steps: int = LOOP_STEPS) -> dict:
+    """Run the loop for ``steps`` commands; return the runtime figures as a dict.
+
+    Keys: ``hil_steps_per_s``, ``cycle_latency_us_p50``, ``cycle_latency_us_p99``
+    (frame received -> command sent, in the runtime), ``rss_mb`` (runtime peak
+    RSS), ``start_s`` (runtime launch -> link open), plus what was measured.
+    """
+    with tempfile.TemporaryDirectory(prefix="echodrive-loopbench-") as tmp:
+        folder = Path(tmp)
+        source = "given"
+        if model_path is None:
+            model_path, source = (
+                str(build_bench_model(folder)),
+                "built: train mlp-sarsa 20 it + export",
+            )
+        emu = subprocess.Popen(
+            _echodrive("emulate", "--link-kind", "serial", "--mode", "lockstep", "--seed", "0"),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
+        )
+        try:
+            port = _announced_path(emu, ANNOUNCE_TIMEOUT_S)
+            summary_path = folder / "run-summary.json"
+            launched_s = time.monotonic()
+            done = subprocess.run(
+                _echodrive("run", "--model", str(model_path), "--link", f"serial:{port}",
+                           "--max-steps", str(steps), "--summary", str(summary_path)),
+                capture_output=True, text=True, timeout=RUN_TIMEOUT_S,
+            )  # fmt: skip
+        finally:
+            _stop(emu)
+        if done.returncode != 0:
+            raise EchodriveError(f"echodrive run failed (exit {done.returncode}):\n{done.stderr}")
+        s = json.loads(summary_path.read_text())
+    loop_s = s["duration_s"]
+    return {
+        "hil_steps_per_s": s["cycles"] / loop_s if loop_s > 0 else None,
+        "cycle_latency_us_p50": s["latency_us_p50"],
+        "cycle_latency_us_p99": s["latency_us_p99"],
+        "rss_mb": s["max_rss_mb"],
+        "start_s": s["ready_monotonic_s"] - launched_s,
+        "loop_steps": s["cycles"],
+        "loop_frames_lost": s["frames_lost"],
+        "loop_watchdog_trips": len(s["watchdog_trips"]),
+        "loop_link": "serial over a pty, echodrive emulate --mode lockstep",
+        "loop_model": str(model_path) if source == "given" else source,
+    }
+
+
+if __name__ == "__main__":
+    print(json.dumps(run_loop_bench(sys.argv[1] if len(sys.argv) > 1 else None), indent=2))
