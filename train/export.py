@@ -123,10 +123,14 @@ def _torch_q(net: Any, states: np.ndarray, *, double: bool = False) -> np.ndarra
     return np.concatenate(parts)
 
 
-def _single_sample_mismatches(policy: Policy, states: np.ndarray, batch_actions: np.ndarray) -> int:
-    """How often ``act()`` (the car's one-reading path) disagrees with ``act_batch``."""
+def _single_sample(policy: Policy, states: np.ndarray, batch_actions: np.ndarray):
+    """Run the first states one by one through ``act()`` and ``q_values()``, the car's path.
+
+    Returns how often ``act()`` disagrees with ``act_batch`` and the per-reading Q-values.
+    """
     n = min(SINGLE_SAMPLE_STATES, len(states))
-    return sum(int(policy.act(states[i])) != int(batch_actions[i]) for i in range(n))
+    mismatches = sum(int(policy.act(states[i])) != int(batch_actions[i]) for i in range(n))
+    return mismatches, np.stack([policy.q_values(states[i]) for i in range(n)])
 
 
 def onnx_parity(policy: Policy, net: Any, states: ParityStates) -> dict[str, Any]:
@@ -160,7 +164,8 @@ def onnx_parity(policy: Policy, net: Any, states: ParityStates) -> dict[str, Any
             "max_abs_dq": float(dq[part].max()),
             "greedy_mismatches": int(flip[part].sum()),
         }
-    single = _single_sample_mismatches(policy, s, q_o.argmax(axis=1))
+    single, q_single = _single_sample(policy, s, q_o.argmax(axis=1))
+    single_dq = float(np.abs(q_single - q_t[: len(q_single)]).max())
     report.update(
         max_abs_dq=float(dq.max()),
         max_abs_dq_limit=limit,
@@ -173,9 +178,10 @@ def onnx_parity(policy: Policy, net: Any, states: ParityStates) -> dict[str, Any
         torch_near_ties=int(near_tie.sum()),
         single_sample_states=min(SINGLE_SAMPLE_STATES, len(s)),
         single_sample_mismatches=single,
+        single_sample_max_abs_dq=single_dq,
     )
     report["passed"] = (
-        report["max_abs_dq"] <= limit
+        max(report["max_abs_dq"], single_dq) <= limit
         and report["greedy_mismatches_not_near_tie"] == 0
         and single == 0
     )
@@ -206,7 +212,7 @@ def table_parity(
         "states": len(s),
         "npz_mismatches": int((npz_actions != float_greedy).sum()),
         "single_sample_states": min(SINGLE_SAMPLE_STATES, len(s)),
-        "single_sample_mismatches": _single_sample_mismatches(policy, s, npz_actions),
+        "single_sample_mismatches": _single_sample(policy, s, npz_actions)[0],
         "dequantized_argmax_differs_states": int((dequant != float_greedy).sum()),
         "dequantized_argmax_differs_rows": int(rows_deq.sum()),
         "table_rows": len(q_table),
