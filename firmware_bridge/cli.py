@@ -108,6 +108,8 @@ def _config_from_args(args: argparse.Namespace):
 
 def run_emulate(args: argparse.Namespace) -> int:
     """Open the port, announce it, serve until SIGTERM/SIGINT or the episode budget; exit 0."""
+    # pygame greets on stdout when imported; the first stdout line is the port.
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
     config = _config_from_args(args)
     from echodrive.firmware_bridge.emulator import DeviceEmulator
 

@@ -19,6 +19,7 @@ import abc
 import contextlib
 import os
 import select
+import stat
 import tempfile
 import time
 import tty
@@ -286,7 +287,7 @@ class SerialTransport(DeviceTransport):
         self.decoder = FrameDecoder()
         self._pty: _StablePty | None = None
         self._serial = None
-        if port is not None and Path(port).exists() and not Path(port).is_symlink():
+        if port is not None and _is_char_device(port):
             self._serial = _open_existing(port, baud)
             self._fd = self._serial.fileno()
             self._path = port
@@ -382,6 +383,14 @@ class SerialTransport(DeviceTransport):
 
     def rx_stats(self) -> dict:
         return self.decoder.stats.to_dict()
+
+
+def _is_char_device(path: str) -> bool:
+    """True for an existing serial device (or a link to one, like /dev/serial/by-id/...)."""
+    try:
+        return stat.S_ISCHR(os.stat(path).st_mode)
+    except OSError:
+        return False
 
 
 def _open_existing(port: str, baud: int):
