@@ -119,6 +119,7 @@ def run_loop_bench(model_path: str | None, *, steps: int = LOOP_STEPS) -> dict:
         "rss_mb": s["max_rss_mb"],
         "start_s": s["ready_monotonic_s"] - launched_s,
         "loop_steps": s["cycles"],
+        "runtime_cpu_us_per_step": 1e6 * s["loop_cpu_s"] / s["cycles"] if s["cycles"] else None,
         "loop_frames_lost": s["frames_lost"],
         "loop_watchdog_trips": len(s["watchdog_trips"]),
         "loop_link": "serial over a pty, echodrive emulate --mode lockstep",

@@ -137,6 +137,7 @@ class LoopStats:
     frames_invalid: int = 0
     frames_lost: int = 0  # sequence numbers skipped between received frames
     stops_sent: int = 0  # STOP commands from the watchdog or on shutdown
+    loop_cpu_s: float = 0.0  # [s] CPU time of this process inside run() (all threads)
     link_counters: dict = field(default_factory=dict)  # summed over every link opened
     watchdog_trips: list[WatchdogTrip] = field(default_factory=list)
     reconnects: list[Reconnect] = field(default_factory=list)
@@ -238,6 +239,7 @@ class ControlLoop:
 
     def run(self, stop: threading.Event, limits: RunLimits = RunLimits()) -> StopReason:
         """Drive until ``stop`` is set or a limit is reached; STOP before any crash."""
+        cpu0_s = time.process_time()
         try:
             while True:
                 reason = self._limit_reached(stop, limits)
@@ -252,6 +254,8 @@ class ControlLoop:
             if self._link is not None:
                 self._send_stop("error")
             raise
+        finally:
+            self.stats.loop_cpu_s += time.process_time() - cpu0_s
 
     def _limit_reached(self, stop: threading.Event, limits: RunLimits) -> StopReason | None:
         if stop.is_set():
@@ -500,6 +504,7 @@ class ControlLoop:
             "latency_us_p99": s.latency_percentile_us(99),
             "link_counters": counters,
             "device_status": asdict(status) if status is not None else None,
+            "loop_cpu_s": s.loop_cpu_s,
             "max_rss_mb": max_rss_mb(),
         }
 

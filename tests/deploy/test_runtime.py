@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import json
+import logging
 import os
 import select
 import signal
@@ -280,6 +281,22 @@ def test_telemetry_records_every_cycle_and_the_watchdog(tmp_path):
     assert run.q_values[1, 2] == np.float32(0.7)
     s = summarize(run)
     assert s.watchdog_trips == 1 and s.watchdog_stopped_s > 0
+
+
+def test_status_line_reports_rate_latency_and_counters(caplog):
+    timing = RuntimeTiming(
+        watchdog_timeout_s=0.05,
+        reconnect_backoff_initial_s=0.01,
+        reconnect_backoff_max_s=0.04,
+        status_period_s=0.1,
+    )
+    port = FakePort([frame(1), frame(2), ("silence", 0.35), frame(3)])
+    with caplog.at_level(logging.INFO, logger="echodrive.deploy.runtime"):
+        run_loop(port, CarConfig(timing=timing), limits=RunLimits(max_steps=3))
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("status:")]
+    assert len(lines) >= 2
+    assert "cycles/s, latency p99" in lines[0]
+    assert "crc errors 2" in lines[-1] and "watchdog trips 1" in lines[-1]
 
 
 def test_runtime_path_imports_no_torch_pygame_gymnasium_or_numba():
