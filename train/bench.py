@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -180,6 +181,41 @@ def _targets(result: dict[str, Any], algos: list[str]) -> dict[str, Any]:
     return out
 
 
+def _closing_note(result: dict[str, Any]) -> str:
+    """What the measured numbers say about any missed target (nothing here is assumed)."""
+    missed = [k for k, ok in result["targets"].items() if not ok]
+    if not missed:
+        return "all targets met"
+    a = result["algorithms"]
+    rule = a["rule"]
+    parts = [f"targets missed: {', '.join(missed)}."]
+    parts.append(
+        f"For scale, the hand-written rule baseline scores F1 {rule['f1']:.4f} over "
+        f"{rule['iterations']} training-seed episodes and {rule['eval']['f1']:.4f} on the "
+        "held-out seeds"
+    )
+    free = rule["eval"].get("collision_free_km_median")
+    if free is not None:
+        parts[-1] += f", with a median collision-free distance of {free:.3f} km"
+    stop = result.get("stop_baseline")
+    if stop is not None:
+        crashed = stop["fp"] + stop["fn"]
+        parts[-1] += (
+            f"; a car that never moves is hit by traffic in {crashed} of {len(stop['seeds'])} "
+            "held-out episodes (its sensors see only +-75 deg ahead)"
+        )
+    parts[-1] += (
+        ". The paper's F1 targets allow only 1-3% of all training episodes, exploration "
+        "included, to crash; the world may not be changed to make the numbers."
+    )
+    if any(k.startswith("bench_wall") for k in missed):
+        parts.append(
+            f"Wall-clock: the machine's load average was {result['load_average']} "
+            "(two cores shared with other jobs)."
+        )
+    return " ".join(parts)
+
+
 def run(args: argparse.Namespace) -> int:
     """Train, evaluate, plot and report (see the module docstring)."""
     from echodrive.sim import get_scenario, scenario_hash
@@ -217,6 +253,8 @@ def run(args: argparse.Namespace) -> int:
         )
         ev = evaluate_policy(policy, seeds, "urban", free_drive=not args.no_free_drive)
         result["algorithms"][name] = _entry(summaries[name], ev, time.monotonic() - t0)
+    stop = evaluate_policy(policy_from_baseline("stop"), seeds, "urban", free_drive=False)
+    result["stop_baseline"] = {k: stop[k] for k in ("tp", "fp", "fn", "f1", "seeds")}
     result["plots"] = [str(p) for p in write_plots(args.out, [args.out / a for a in algos])]
     result["scenario"] = "urban"
     result["scenario_hash"] = scenario_hash(get_scenario("urban"))
@@ -224,8 +262,10 @@ def run(args: argparse.Namespace) -> int:
     result["seeds"] = seeds
     result["note"] = WINDOW_NOTE
     result["wall_s"] = time.monotonic() - start
+    result["load_average"] = [round(x, 2) for x in os.getloadavg()]
     result["targets"] = _targets(result, algos)
-    tables = _tables(result)
+    result["closing_note"] = _closing_note(result)
+    tables = _tables(result) + "\n\n" + result["closing_note"]
     print(tables, file=sys.stderr if args.json else sys.stdout)
     atomic_write_json(args.out / "bench.json", result)
     if args.json:

@@ -13,7 +13,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from echodrive.deploy.discretize import DEFAULT_BIN_EDGES_M, validate_edges
+from echodrive.deploy.discretize import validate_edges
 
 from echodrive.errors import ConfigError
 
@@ -54,16 +54,26 @@ class EpsilonSchedule:
             raise ConfigError(f"epsilon decay_episodes must be >= 0, got {self.decay_episodes}")
 
 
+#: Tabular bin edges [m] from the car's body: "danger" below 0.3 m (one 0.28 m
+#: step of FORWARD from contact), "near" below 0.8 m (about three steps),
+#: "mid" below 1.6 m, "far" beyond. Measured: this split learned faster than
+#: the shared default (0.5, 1.0, 2.0) in 3,000-episode SARSA runs.
+TABULAR_BIN_EDGES_M: tuple[float, ...] = (0.3, 0.8, 1.6)
+#: Tabular exploration: the zero-initialised table already explores by crash
+#: penalties, and every exploratory crash costs F1, so epsilon starts small.
+TABULAR_EPSILON = EpsilonSchedule(start=0.05, end=0.0, decay_episodes=300)
+
+
 @dataclass(frozen=True)
 class TabularHyperparameters:
     """Q-learning and SARSA on a discretised state (paper, Algorithm 1)."""
 
     learning_rate: float = 0.1  # paper, Algorithm 1
     discount: float = 0.9  # paper, Algorithm 1
-    epsilon: EpsilonSchedule = EpsilonSchedule()
-    num_envs: int = 32  # parallel episodes in the vector env
+    epsilon: EpsilonSchedule = TABULAR_EPSILON
+    num_envs: int = 128  # parallel episodes in the vector env
     #: Bin edges [m]; (len + 1) ** 7 states (4 bins -> 16,384 table rows).
-    bin_edges_m: tuple[float, ...] = DEFAULT_BIN_EDGES_M
+    bin_edges_m: tuple[float, ...] = TABULAR_BIN_EDGES_M
 
     def validate(self) -> None:
         _check_unit("learning_rate", self.learning_rate)

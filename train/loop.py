@@ -159,6 +159,76 @@ def summarize(config: dict, run: _Run, *, interrupted: bool) -> dict[str, Any]:
     }
 
 
+def _restore(run_dir: Path, config: dict, learner: Learner, rng: np.random.Generator) -> _Run:
+    """Load the checkpoint into ``learner`` and ``rng``; trim metrics.csv to match it.
+
+    Everything is validated before ``metrics.csv`` is touched, so a bad
+    checkpoint leaves the run folder exactly as it was.
+    """
+    from echodrive.errors import ModelFormatError
+
+    ckpt = load_checkpoint(run_dir, config)
+    learner.load(ckpt)
+    try:
+        rng.bit_generator.state = ckpt.state["rng"]
+        run = _Run(
+            F1Tracker.from_state_dict(ckpt.state["tracker"]),
+            float(ckpt.state["wall_s"]),
+            int(ckpt.state["env_steps"]),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ModelFormatError(f"{ckpt.path}: corrupt training state ({exc})") from None
+    if run.tracker.episodes != ckpt.iterations_done:
+        raise ModelFormatError(f"{ckpt.path}: tracker and iterations_done disagree")
+    truncate_metrics(run_dir / METRICS_FILE, run.tracker.episodes)
+    return run
+
+
+class _Stepper:
+    """Steps the vector env under the epsilon-greedy behaviour policy and feeds the learner."""
+
+    def __init__(
+        self, env, learner: Learner, hp: Any, rng: np.random.Generator, run: _Run, reset_seed: int
+    ) -> None:
+        self.env, self.learner, self.hp, self.rng, self.run = env, learner, hp, rng, run
+        obs, _ = env.reset(seed=reset_seed)
+        self.feats = learner.features(obs)
+        self.epsilon = hp.epsilon.value(run.tracker.episodes)
+        self.actions = epsilon_greedy(learner.greedy(self.feats), self.epsilon, rng)
+        self.ep_return = np.zeros(hp.num_envs, dtype=np.float64)
+
+    def step(self, budget: int) -> int:
+        """One vector step and one learner update; returns the episodes counted."""
+        learner, run = self.learner, self.run
+        obs, reward, terminated, truncated, info = self.env.step(self.actions)
+        run.env_steps += self.hp.num_envs
+        self.ep_return += reward
+        done = terminated | truncated
+        next_feats = learner.features(obs)
+        boot_feats = next_feats
+        if done.any():  # bootstrap from the state the action led to, not the reset one
+            boot_feats = next_feats.copy()
+            boot_feats[done] = learner.features(info["final_obs"][done])
+        next_actions = epsilon_greedy(learner.greedy(boot_feats), self.epsilon, self.rng)
+        loss = learner.update(
+            Transition(self.feats, self.actions, reward, boot_feats, next_actions, terminated)
+        )
+        if loss is not None:
+            run.loss_sum += loss
+            run.loss_n += 1
+        counted = 0
+        if done.any():
+            rows = np.flatnonzero(done)
+            counted = _record_finished(run, rows, info, self.ep_return, self.epsilon, budget)
+            self.ep_return[rows] = 0.0
+            self.epsilon = self.hp.epsilon.value(run.tracker.episodes)
+            # Fresh episodes start with an action chosen in their own first state.
+            fresh = learner.greedy(next_feats[rows])
+            next_actions[rows] = epsilon_greedy(fresh, self.epsilon, self.rng)
+        self.feats, self.actions = next_feats, next_actions
+        return counted
+
+
 def train_run(
     run_dir: str | Path,
     config: dict[str, Any],
@@ -170,45 +240,20 @@ def train_run(
 ) -> dict[str, Any]:
     """Train (or resume) the run in ``run_dir`` described by ``config``; returns the summary."""
     from echodrive.sim import UrbanVectorEnv
+    from tqdm import tqdm
 
     run_dir = Path(run_dir)
     algo, seed, budget = config["algo"], int(config["seed"]), int(config["iterations"])
     hp = hyperparameters_from_json(algo, config["hyperparameters"], str(run_dir / "config.json"))
     rng = np.random.default_rng(seed)
     learner = make_learner(algo, hp, rng, seed)
-    run = _Run(F1Tracker(), 0.0, 0)
-    if resume:
-        ckpt = load_checkpoint(run_dir, config)  # validates before anything is touched
-        learner.load(ckpt)
-        try:
-            rng.bit_generator.state = ckpt.state["rng"]
-            run = _Run(
-                F1Tracker.from_state_dict(ckpt.state["tracker"]),
-                float(ckpt.state["wall_s"]),
-                int(ckpt.state["env_steps"]),
-            )
-        except (KeyError, TypeError, ValueError) as exc:
-            from echodrive.errors import ModelFormatError
-
-            raise ModelFormatError(f"{ckpt.path}: corrupt training state ({exc})") from None
-        truncate_metrics(run_dir / METRICS_FILE, run.tracker.episodes)
-
+    run = _restore(run_dir, config, learner, rng) if resume else _Run(F1Tracker(), 0.0, 0)
     env = UrbanVectorEnv(
         hp.num_envs,
         config["scenario"],
         max_steps=int(config["max_steps"]),
         autoreset_mode="same_step",
     )
-    obs, _ = env.reset(seed=train_reset_seed(seed, run.tracker.episodes))
-    feats = learner.features(obs)
-    epsilon = hp.epsilon.value(run.tracker.episodes)
-    actions = epsilon_greedy(learner.greedy(feats), epsilon, rng)
-    ep_return = np.zeros(hp.num_envs, dtype=np.float64)
-    next_ckpt = (run.tracker.episodes // checkpoint_every + 1) * checkpoint_every
-    interrupted = False
-
-    from tqdm import tqdm
-
     bar = tqdm(
         total=budget,
         initial=run.tracker.episodes,
@@ -219,48 +264,24 @@ def train_run(
         mininterval=0.5,
         dynamic_ncols=True,
     )
-    last_postfix = 0.0
+    next_ckpt = (run.tracker.episodes // checkpoint_every + 1) * checkpoint_every
+    interrupted = False
     try:
+        stepper = _Stepper(env, learner, hp, rng, run, train_reset_seed(seed, run.tracker.episodes))
         while run.tracker.episodes < budget:
             if should_stop():
                 interrupted = True
                 break
-            obs, reward, terminated, truncated, info = env.step(actions)
-            run.env_steps += hp.num_envs
-            ep_return += reward
-            done = terminated | truncated
-            next_feats = learner.features(obs)
-            boot_feats = next_feats
-            if done.any():
-                boot_feats = next_feats.copy()
-                boot_feats[done] = learner.features(info["final_obs"][done])
-            next_actions = epsilon_greedy(learner.greedy(boot_feats), epsilon, rng)
-            loss = learner.update(
-                Transition(feats, actions, reward, boot_feats, next_actions, terminated)
+            counted = stepper.step(budget)
+            if not counted:
+                continue
+            bar.update(counted)
+            bar.set_postfix(
+                f1=f"{run.tracker.f1():.4f}", f1_win=f"{run.tracker.f1_window():.4f}", refresh=False
             )
-            if loss is not None:
-                run.loss_sum += loss
-                run.loss_n += 1
-            if done.any():
-                rows = np.flatnonzero(done)
-                n = _record_finished(run, rows, info, ep_return, epsilon, budget)
-                ep_return[rows] = 0.0
-                epsilon = hp.epsilon.value(run.tracker.episodes)
-                # Fresh episodes start with an action chosen in their own first state.
-                next_actions[rows] = epsilon_greedy(learner.greedy(next_feats[rows]), epsilon, rng)
-                bar.update(n)
-                now = time.monotonic()
-                if now - last_postfix > 0.5:
-                    bar.set_postfix(
-                        f1=f"{run.tracker.f1():.4f}",
-                        f1_win=f"{run.tracker.f1_window():.4f}",
-                        refresh=False,
-                    )
-                    last_postfix = now
-                if run.tracker.episodes >= next_ckpt and run.tracker.episodes < budget:
-                    _save(run_dir, config, learner, run, rng)
-                    next_ckpt = (run.tracker.episodes // checkpoint_every + 1) * checkpoint_every
-            feats, actions = next_feats, next_actions
+            if next_ckpt <= run.tracker.episodes < budget:
+                _save(run_dir, config, learner, run, rng)
+                next_ckpt = (run.tracker.episodes // checkpoint_every + 1) * checkpoint_every
     except KeyboardInterrupt:
         interrupted = True
     finally:

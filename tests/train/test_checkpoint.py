@@ -16,6 +16,7 @@ from echodrive.train.checkpoint import (
     atomic_write_bytes,
     load_run,
 )
+from echodrive.train.config import TABULAR_BIN_EDGES_M
 from echodrive.train.networks import QNetwork
 
 from echodrive.errors import ModelFormatError
@@ -34,7 +35,8 @@ def test_load_run_tabular(tiny_runs):
     assert art.q_table.shape == (4**7, 4) and art.q_table.dtype == np.float64
     assert art.bin_edges.dtype == np.float32
     assert art.config["format"] == "echodrive-run"
-    assert art.config["bin_edges"] == [0.5, 1.0, 2.0]
+    assert art.config["bin_edges"] == list(TABULAR_BIN_EDGES_M)
+    np.testing.assert_array_equal(art.bin_edges, np.float32(TABULAR_BIN_EDGES_M))
     assert len(art.scenario_hash) == 64
 
 

@@ -92,7 +92,8 @@ def test_greedy_ties_go_to_the_lowest_action_id():
 def test_discretisation_edges_and_state_count():
     edges = np.asarray(DEFAULT_BIN_EDGES_M, dtype=np.float32)
     assert num_states(edges) == 4**7 == 16_384
-    learner = TabularLearner("sarsa", TabularHyperparameters())
+    assert num_states(TabularHyperparameters().bin_edges_m) == 16_384
+    learner = TabularLearner("sarsa", TabularHyperparameters(bin_edges_m=DEFAULT_BIN_EDGES_M))
     assert learner.q_table.shape == (16_384, 4)
     # A reading exactly on an edge falls in the upper bin; sensor 0 is the lowest digit.
     ranges = np.full((5, 7), RANGE_MIN_M, dtype=np.float32)

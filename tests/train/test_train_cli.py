@@ -12,8 +12,8 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import TINY_ITERATIONS, cli_env, run_cli
 from echodrive.train.checkpoint import load_run
+from train_cli_helpers import TINY_ITERATIONS, cli_env, run_cli
 
 
 def _episodes(run: Path) -> list[int]:
