@@ -46,7 +46,13 @@ from echodrive.deploy.policy import (
     table_arrays,
     table_npz_bytes,
 )
-from echodrive.train.checkpoint import RunArtifacts, atomic_write_bytes, atomic_write_json, load_run
+from echodrive.train.checkpoint import (
+    RunArtifacts,
+    atomic_write_bytes,
+    atomic_write_json,
+    load_run,
+    read_config,
+)
 from echodrive.train.config import TABULAR_ALGOS
 
 from echodrive.errors import ConfigError, ModelFormatError
@@ -290,8 +296,9 @@ def _file_entry(path: Path) -> dict[str, Any]:
     return {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
 
 
-def _resolve_formats(art: RunArtifacts, formats: tuple[str, ...] | None) -> tuple[str, ...]:
-    tabular = art.algo in TABULAR_ALGOS
+def _resolve_formats(run_dir: Path, algo: str, formats: tuple[str, ...] | None) -> tuple[str, ...]:
+    """The files to write; ConfigError for one this run's algorithm cannot produce."""
+    tabular = algo in TABULAR_ALGOS
     if not formats:
         return ("npz", "header") if tabular else ("onnx",)
     for f in formats:
@@ -299,13 +306,13 @@ def _resolve_formats(art: RunArtifacts, formats: tuple[str, ...] | None) -> tupl
             raise ConfigError(f"unknown export format {f!r}: choose from {', '.join(FORMATS)}")
         if tabular and f == "onnx":
             raise ConfigError(
-                f"{art.run_dir}: a {art.algo} run is a Q-table; export npz or header, not onnx"
+                f"{run_dir}: a {algo} run is a Q-table; export npz or header, not onnx"
             )
         if not tabular and f in ("npz", "header"):
             what = "a C header" if f == "header" else "an npz Q-table"
             raise ConfigError(
-                f"{art.run_dir}: {what} needs a tabular run (q-learning or sarsa), "
-                f"but this run is {art.algo}; export onnx instead"
+                f"{run_dir}: {what} needs a tabular run (q-learning or sarsa), "
+                f"but this run is {algo}; export onnx instead"
             )
     return tuple(dict.fromkeys(formats))
 
@@ -373,8 +380,12 @@ def export_run(
             only ``export_report.json`` is written, no policy file).
         ConfigError: a format the run cannot produce (e.g. a header for MLP-SARSA).
     """
+    run_dir = Path(run_dir)
+    # config.json alone settles the formats: refuse a bad request before loading torch.
+    formats = _resolve_formats(run_dir, read_config(run_dir)["algo"], formats)
+    if header_q_values and "header" not in formats:
+        raise ConfigError(f"{run_dir}: Q-values in the header need a header export (a tabular run)")
     art = load_run(run_dir)
-    formats = _resolve_formats(art, formats)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a folder")

@@ -74,7 +74,8 @@ def cmd_export(args: argparse.Namespace) -> int:
             f"(limit {p['max_abs_dq_limit']:g}), greedy mismatches {p['greedy_mismatches']} "
             f"({p['greedy_mismatches_not_near_tie']} not at a near-tie; "
             f"{p['torch_near_ties']} near-ties in torch), "
-            f"act() vs batch mismatches {p['single_sample_mismatches']}/{p['single_sample_states']}"
+            f"one-reading act(): {p['single_sample_mismatches']} mismatches of "
+            f"{p['single_sample_states']:,}, max |dQ| {p['single_sample_max_abs_dq']:.3g}"
         )
     else:
         c = (

@@ -26,7 +26,7 @@ from echodrive.deploy.policy import NPZ_KEYS, load_policy, table_arrays, table_n
 from echodrive.train import export
 from echodrive.train.checkpoint import load_run
 
-from echodrive.errors import ModelFormatError
+from echodrive.errors import ConfigError, ModelFormatError
 from echodrive.layout import SENSOR_ANGLES_DEG
 
 PARITY = 20_000
@@ -241,6 +241,20 @@ def test_table_format_subset(runs, tmp_path):
     dest = tmp_path / "npz-only"
     export.export_run(runs["q-learning"], dest, formats=("npz",), parity_count=2000)
     assert sorted(p.name for p in dest.iterdir()) == ["export_report.json", "qtable.npz"]
+
+
+def test_header_with_q_values_compiles_and_passes(runs, tmp_path):
+    dest = tmp_path / "with-q"
+    report = export.export_run(runs["q-learning"], dest, parity_count=2000, header_q_values=True)
+    assert report["passed"]
+    text = (dest / "qtable.h").read_text()
+    assert "static const int16_t echodrive_qtable_q[" in text and "ECHODRIVE_QTABLE_Q_SCALE" in text
+
+
+def test_header_q_values_for_mlp_run_is_refused(runs, tmp_path):
+    with pytest.raises(ConfigError, match="need a header export"):
+        export.export_run(runs["mlp-sarsa"], tmp_path / "o", header_q_values=True)
+    assert not (tmp_path / "o").exists()
 
 
 # --- bad input through the real CLI: exit 2, one line, nothing written ----------------
