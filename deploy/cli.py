@@ -12,6 +12,7 @@ import logging
 import signal
 import threading
 import time
+from pathlib import Path
 
 log = logging.getLogger("echodrive.deploy.run")
 
@@ -100,9 +101,13 @@ def _drive(args: argparse.Namespace, stop: threading.Event) -> int:
     from echodrive.deploy.telemetry import TelemetryWriter, write_json_atomic
     from echodrive.firmware_bridge.link import open_link, parse_link_url
 
+    from echodrive.errors import ConfigError
+
     t_start = time.monotonic()
     car = load_car_config(args.config)
     parse_link_url(args.link)  # a bad URL is reported before anything else happens
+    if args.summary and not Path(args.summary).resolve().parent.is_dir():
+        raise ConfigError(f"--summary {args.summary}: folder does not exist")
     policy = load_policy(args.model, expected_layout=car.expected_layout())
     telemetry = None
     if args.telemetry:

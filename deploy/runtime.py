@@ -510,6 +510,18 @@ class ControlLoop:
 
 
 def max_rss_mb() -> float:
-    """Peak resident memory of this process [MB]."""
+    """Peak resident memory of this process [MB].
+
+    On Linux this is ``VmHWM`` of /proc/self/status: ``ru_maxrss`` also counts
+    the pre-exec image of the parent that forked us (a bench or a shell with
+    big libraries loaded), which is not the runtime's memory.
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return rss / (1024.0 * 1024.0) if sys.platform == "darwin" else rss / 1024.0

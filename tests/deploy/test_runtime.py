@@ -599,6 +599,14 @@ def _bad_input_cases(tmp: Path, table_model: Path) -> dict[str, tuple[list, tupl
             ["--model", table_model, "--config", bad_field],
             ("motors.left.trim",),
         ),
+        "telemetry folder missing": (
+            ["--model", table_model, "--telemetry", tmp / "no" / "t.jsonl"],
+            ("t.jsonl",),
+        ),
+        "summary folder missing": (
+            ["--model", table_model, "--summary", tmp / "no" / "s.json"],
+            ("--summary",),
+        ),
     }
 
 
