@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import abc
 import contextlib
+import errno
 import os
 import select
 import stat
@@ -37,6 +38,10 @@ from echodrive.errors import ConfigError, LinkError
 #: CRC, ACK, EOF, intermission), bit stuffing not counted.
 CAN_FRAME_OVERHEAD_BITS = 47  # [bit]
 _READ_CHUNK = 4096  # [bytes]
+#: The device starts talking this long after a host opens the pty: pyserial
+#: flushes the input buffer just after opening, which would eat a frame
+#: written in between.
+HOST_SETTLE_S = 0.05  # [s]
 
 
 class DeviceTransport(abc.ABC):
@@ -59,6 +64,8 @@ class DeviceTransport(abc.ABC):
         self._tx_free_at = 0.0  # [monotonic s] the wire is busy until then
         self.messages_sent = 0
         self.messages_received = 0
+        self.messages_dropped_no_host = 0  # not sent: no host had the port open
+        self.host_arrivals = 0  # times a host opened the port
         self.units_dropped_full = 0  # writes lost because the host was not reading
         self.connected = True
         self._closed = False
@@ -71,10 +78,16 @@ class DeviceTransport(abc.ABC):
         """The stable path the host opens, or None for an in-process bus."""
         return None
 
-    def send(self, message: Message) -> None:
-        """Queue ``message`` for the host with faults, latency and pacing; write what is due."""
-        if not self.connected:
-            return
+    def send(self, message: Message) -> bool:
+        """Queue ``message`` for the host with faults, latency and pacing; write what is due.
+
+        Returns False, and sends nothing, while no host has the port open (or
+        it is unplugged): such a frame could never arrive, so it is neither
+        counted as sent nor given to the fault injector.
+        """
+        if not (self.connected and self.host_present()):
+            self.messages_dropped_no_host += 1
+            return False
         delay_s = self.injector.tx_delay_s()
         now = time.monotonic()
         for unit, bits in self._encode(message):
@@ -84,6 +97,11 @@ class DeviceTransport(abc.ABC):
             self._tx.append((self._tx_free_at, unit))
         self.messages_sent += 1
         self._flush_due(time.monotonic())
+        return True
+
+    def host_present(self) -> bool:
+        """Whether a host has the port open now (always True where that cannot be seen)."""
+        return True
 
     def poll(self, timeout_s: float) -> list[Message]:
         """Messages from the host within ``timeout_s`` (returns as soon as any arrive)."""
@@ -202,9 +220,9 @@ class DeviceTransport(abc.ABC):
 class _StablePty:
     """A pty whose slave is reachable through a symlink that survives re-creation.
 
-    The device keeps the slave end open too, so reads on the master never see
-    EIO while no host has the port open; the slave is put in raw mode at once
-    so nothing the device writes before the host opens is mangled.
+    The device closes its own slave fd at once, so reads on the master fail
+    with EIO exactly while no host has the port open: that is how the device
+    knows a host is there (a CDC-ACM gadget sees the same through DTR).
     """
 
     def __init__(self, link_path: str | None, name: str) -> None:
@@ -214,36 +232,39 @@ class _StablePty:
         else:
             self._tmpdir = None
             self.link = Path(link_path)
-            if self.link.exists() or self.link.is_symlink():
+            if self.link.is_symlink() and not self.link.exists():
+                self.link.unlink()  # dangling link left by a killed emulator
+            elif self.link.exists() or self.link.is_symlink():
                 raise ConfigError(
-                    f"--port {link_path}: already exists; give a new path for the link"
+                    f"--port {link_path}: already exists and is not a serial device; "
+                    "give a new path for the emulator's link"
                 )
             if not self.link.parent.is_dir():
                 raise ConfigError(f"--port {link_path}: folder {self.link.parent} does not exist")
         self.master = -1
-        self._slave = -1
         self.open()
 
     def open(self) -> None:
         master, slave = os.openpty()
         tty.setraw(slave)
+        name = os.ttyname(slave)
+        os.close(slave)
         os.set_blocking(master, False)
-        self.master, self._slave = master, slave
+        self.master = master
         tmp = self.link.with_name(f".{self.link.name}.{os.getpid()}.tmp")
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
-        os.symlink(os.ttyname(slave), tmp)
+        os.symlink(name, tmp)
         os.replace(tmp, self.link)  # atomic re-point: the path is never half-made
 
     def shut(self) -> None:
-        """Remove the link and close both ends (the host's reads fail with EIO)."""
+        """Remove the link and close the pty (the host's reads fail with EIO)."""
         with contextlib.suppress(FileNotFoundError):
             self.link.unlink()
-        for fd in (self.master, self._slave):
-            if fd >= 0:
-                with contextlib.suppress(OSError):
-                    os.close(fd)
-        self.master = self._slave = -1
+        if self.master >= 0:
+            with contextlib.suppress(OSError):
+                os.close(self.master)
+        self.master = -1
 
     def remove(self) -> None:
         self.shut()
@@ -287,6 +308,8 @@ class SerialTransport(DeviceTransport):
         self.decoder = FrameDecoder()
         self._pty: _StablePty | None = None
         self._serial = None
+        self._rx_pending = b""
+        self._host_since: float | None = None  # [monotonic s] the host opened the pty
         if port is not None and _is_char_device(port):
             self._serial = _open_existing(port, baud)
             self._fd = self._serial.fileno()
@@ -323,16 +346,46 @@ class SerialTransport(DeviceTransport):
             self.units_dropped_full += 1
             self.injector.wire_reset()
 
+    def host_present(self) -> bool:
+        """A host has the pty open (and has had it for HOST_SETTLE_S); probes the master."""
+        if self._pty is None:
+            return True  # a real port: the far end cannot be seen
+        self._probe()
+        return self._host_since is not None and time.monotonic() >= self._host_since + HOST_SETTLE_S
+
+    def _probe(self) -> None:
+        """Read what is there; EIO means no host has the slave open."""
+        if self._fd < 0:
+            return
+        try:
+            data = os.read(self._fd, _READ_CHUNK)
+        except (BlockingIOError, InterruptedError):
+            data = b""
+        except OSError as exc:
+            if exc.errno != errno.EIO:
+                raise LinkError(f"device side of {self._path}: read failed: {exc}") from exc
+            self._host_since = None
+            return
+        if self._host_since is None:
+            self._host_since = time.monotonic()
+            self.host_arrivals += 1
+            self.decoder.reset()  # a new host session starts a fresh stream
+            self.injector.wire_reset()
+        self._rx_pending += data
+
     def _wait_readable(self, timeout_s: float) -> bool:
-        return _readable(self._fd, timeout_s)
+        if self._rx_pending:
+            return True
+        if self._pty is not None and self._host_since is None:
+            time.sleep(min(timeout_s, 0.005))  # no host: the master only reports EIO
+            self._probe()
+        elif _readable(self._fd, timeout_s):
+            self._probe()
+        return bool(self._rx_pending)
 
     def _read_bytes(self) -> bytes:
-        try:
-            return os.read(self._fd, _READ_CHUNK)
-        except (BlockingIOError, InterruptedError):
-            return b""
-        except OSError as exc:
-            raise LinkError(f"device side of {self._path}: read failed: {exc}") from exc
+        data, self._rx_pending = self._rx_pending, b""
+        return data
 
     def _read(self) -> list[Message]:
         data = self._read_bytes()
@@ -352,6 +405,8 @@ class SerialTransport(DeviceTransport):
         self._pty.shut()
         self._fd = -1
         self._tx.clear()
+        self._rx_pending = b""
+        self._host_since = None
         self.connected = False
 
     def reconnect(self) -> None:
@@ -538,6 +593,8 @@ class SlcanTransport(CanTransport):
         super().__init__(injector, DEFAULT_BITRATE, pace)
         self._pty = _StablePty(port, "ttyACM0")
         self._device = self._make_device()
+        self._rx_frames: list[Any] = []
+        self._was_open = False
 
     def _make_device(self):
         from echodrive.firmware_bridge.slcan_device import SlcanDevice
@@ -554,11 +611,30 @@ class SlcanTransport(CanTransport):
         except OSError as exc:
             raise LinkError(f"device side of {self.path}: write failed: {exc}") from exc
 
+    def host_present(self) -> bool:
+        """The host has the pty open and has opened the CAN channel (``O``)."""
+        self._pump()
+        return self._device.is_open and self._device.host_connected
+
+    def _pump(self) -> None:
+        """Let the adapter answer the host's commands; keep the frames it parsed."""
+        self._rx_frames.extend(self._device.poll(0.0))
+        if self._device.is_open and not self._was_open:
+            self.host_arrivals += 1
+        self._was_open = self._device.is_open
+
     def _wait_readable(self, timeout_s: float) -> bool:
-        return _readable(self._pty.master, timeout_s)
+        if not self._rx_frames:
+            if not self._device.host_connected:
+                time.sleep(min(timeout_s, 0.005))  # no host: the master only reports EIO
+                self._pump()
+            elif _readable(self._pty.master, timeout_s):
+                self._pump()
+        return bool(self._rx_frames)
 
     def _recv_frames(self) -> list[Any]:
-        return list(self._device.poll(0.0))
+        frames, self._rx_frames = self._rx_frames, []
+        return frames
 
     def disconnect(self) -> None:
         self._pty.shut()
@@ -568,6 +644,8 @@ class SlcanTransport(CanTransport):
     def reconnect(self) -> None:
         self._pty.open()
         self._device = self._make_device()
+        self._rx_frames = []
+        self._was_open = False
         self.connected = True
 
     def _close(self) -> None:

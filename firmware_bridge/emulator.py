@@ -283,6 +283,7 @@ class DeviceEmulator:
         self._counts = dict.fromkeys(
             ("sensor_frames_sent", "status_frames_sent", "commands_received", "commands_applied",
              "stale_commands", "heartbeats_received", "unexpected_messages", "lost_exchanges",
+             "exchanges_without_host",
              "world_steps", "rx_discarded_after_stall", "sweep_overruns"),
             0,
         )  # fmt: skip
@@ -295,6 +296,7 @@ class DeviceEmulator:
         self._episode_seed = config.seed
         self._next_sweep_s: float | None = None  # [monotonic s] realtime schedule
         self._next_status_s = 0.0  # [monotonic s]
+        self._greeted = 0  # host arrivals already greeted with a DEVICE_STATUS
         self._closed = False
         self._begin_episode()
 
@@ -364,6 +366,7 @@ class DeviceEmulator:
         self._send_status()
         while not (stop.is_set() or self._stop.is_set() or self.finished.is_set()):
             self._timed_faults(stop)
+            self._greet_new_host()
             loop(stop)
         self.transport.flush(timeout_s=0.5)
         return self.summary()
@@ -404,22 +407,22 @@ class DeviceEmulator:
         seconds = self._world_time_s if self.config.mode is Mode.LOCKSTEP else self._elapsed()
         return round(seconds * 1e6) & _U32
 
-    def _send_sweep(self) -> int:
-        """Send the current world state as one SENSOR_RANGES frame; return its seq."""
+    def _send_sweep(self) -> int | None:
+        """Send the current world state as one SENSOR_RANGES frame; its seq, or None if no
+        host could receive it."""
         ranges, status = sweep_from_obs(self._obs)
         if self.injector.spec.sensors_faulty:
             sent = self._counts["sensor_frames_sent"]
             self.injector.corrupt_readings(ranges, status, self._elapsed(), sent)
         seq = self._seq["sensor"]
-        self._seq["sensor"] = (seq + 1) & 0xFF
         frame = SensorFrame(tuple(ranges), tuple(status), self._device_time_us(), seq)
-        self.transport.send(frame)
-        if self.transport.connected:
-            self._counts["sensor_frames_sent"] += 1
-            if self._counts["sensor_frames_sent"] % self.config.status_every_frames == 0 and (
-                self.config.mode is Mode.LOCKSTEP
-            ):
-                self._send_status()
+        if not self.transport.send(frame):
+            return None
+        self._seq["sensor"] = (seq + 1) & 0xFF
+        self._counts["sensor_frames_sent"] += 1
+        lockstep = self.config.mode is Mode.LOCKSTEP
+        if lockstep and self._counts["sensor_frames_sent"] % self.config.status_every_frames == 0:
+            self._send_status()
         return seq
 
     def _send_status(self) -> None:
@@ -436,11 +439,17 @@ class DeviceEmulator:
             commands_received=self._counts["commands_received"] & _U32,
             seq=self._seq["status"],
         )
-        self._seq["status"] = (self._seq["status"] + 1) & 0xFF
-        t.send(status)
-        if t.connected:
+        if t.send(status):
+            self._seq["status"] = (self._seq["status"] + 1) & 0xFF
             self._counts["status_frames_sent"] += 1
             self._flags = FaultFlags.NONE  # latched flags are reported once
+
+    def _greet_new_host(self) -> None:
+        """A host just opened the port: tell it who we are (firmware, watchdog) first."""
+        arrivals = self.transport.host_arrivals
+        if arrivals != self._greeted and self.transport.host_present():
+            self._greeted = arrivals
+            self._send_status()
 
     def _handle(self, messages: list, now: float) -> list[MotorCommand]:
         """Count host messages; return the valid motor commands among them."""
@@ -478,12 +487,13 @@ class DeviceEmulator:
                 break
             now = time.monotonic()
             for command in self._handle(self.transport.poll(remaining), now):
-                if command.answers_seq == seq:
+                if seq is not None and command.answers_seq == seq:
                     self._apply(command, time.monotonic())
                     self._step_world()
                     return
                 self._counts["stale_commands"] += 1
-        self._counts["lost_exchanges"] += 1
+        # No answer in time (or no host to ask): the watchdog counts it either way.
+        self._counts["lost_exchanges" if seq is not None else "exchanges_without_host"] += 1
         sent = self._counts["sensor_frames_sent"]
         if self.watchdog.miss(time.monotonic(), self._t0, sent, self.config.watchdog_frames):
             self._trip()
@@ -571,6 +581,8 @@ class DeviceEmulator:
                 **self._counts,
                 "messages_sent": t.messages_sent,
                 "messages_received": t.messages_received,
+                "messages_dropped_no_host": t.messages_dropped_no_host,
+                "host_arrivals": t.host_arrivals,
                 "units_dropped_full": t.units_dropped_full,
             },
             "bad_frames_received": t.rx_stats(),

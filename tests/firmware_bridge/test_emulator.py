@@ -402,7 +402,7 @@ def test_disconnect_removes_the_port_and_recreates_it_at_the_same_path():
         path = emu.path
         host = Host(path)
         try:
-            with pytest.raises(serial.SerialException):
+            with pytest.raises((serial.SerialException, OSError)):  # EIO: port gone
                 while True:
                     frame = host.recv(0.1)
                     if frame is not None:
