@@ -26,6 +26,7 @@ LOOP_STEPS = 5000  # commands per benchmark run
 ANNOUNCE_TIMEOUT_S = 60.0  # [s] for the emulator to print its port (numba may compile)
 RUN_TIMEOUT_S = 120.0  # [s] for the runtime to finish its steps
 TRAIN_TIMEOUT_S = 600.0  # [s] to build a model when none is given
+TELEMETRY_RECORDS = 20_000  # records timed for the telemetry writer's cost
 
 
 def _echodrive(*args: str) -> list[str]:
@@ -76,12 +77,32 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.wait()
 
 
+def telemetry_write_us(folder: Path, records: int = TELEMETRY_RECORDS) -> tuple[float, float]:
+    """p50 and p99 [us] of one ``TelemetryWriter.write_cycle`` to a real file in ``folder``."""
+    import numpy as np
+    from echodrive.deploy.telemetry import TelemetryWriter
+
+    q = np.array([1.5, -2.25, 0.125, 3.0], dtype=np.float32)
+    ranges = (1230, 2000, 0xFFFF, 20, 3990, 500, 777)
+    samples = np.empty(records, dtype=np.int64)
+    clock = time.perf_counter_ns
+    with TelemetryWriter(folder / "bench.jsonl", {"model": "bench"}) as tel:
+        for i in range(records):
+            t0 = clock()
+            tel.write_cycle(i * 0.001, i * 1000, i & 0xFF, ranges, i & 3, q, 42.0)
+            samples[i] = clock() - t0
+    p50, p99 = np.percentile(samples / 1000.0, [50, 99])
+    return float(p50), float(p99)
+
+
 def run_loop_bench(model_path: str | None, *, steps: int = LOOP_STEPS) -> dict:
     """Run the loop for ``steps`` commands; return the runtime figures as a dict.
 
     Keys: ``hil_steps_per_s``, ``cycle_latency_us_p50``, ``cycle_latency_us_p99``
     (frame received -> command sent, in the runtime), ``rss_mb`` (runtime peak
-    RSS), ``start_s`` (runtime launch -> link open), plus what was measured.
+    RSS), ``start_s`` (runtime launch -> link open), the runtime's CPU per step,
+    and the cost of one telemetry record (written after the command is sent, so
+    it adds to the cycle time but not to the latency).
     """
     with tempfile.TemporaryDirectory(prefix="echodrive-loopbench-") as tmp:
         folder = Path(tmp)
@@ -111,6 +132,7 @@ def run_loop_bench(model_path: str | None, *, steps: int = LOOP_STEPS) -> dict:
         if done.returncode != 0:
             raise EchodriveError(f"echodrive run failed (exit {done.returncode}):\n{done.stderr}")
         s = json.loads(summary_path.read_text())
+        tel_p50, tel_p99 = telemetry_write_us(folder)
     loop_s = s["duration_s"]
     return {
         "hil_steps_per_s": s["cycles"] / loop_s if loop_s > 0 else None,
@@ -120,6 +142,8 @@ def run_loop_bench(model_path: str | None, *, steps: int = LOOP_STEPS) -> dict:
         "start_s": s["ready_monotonic_s"] - launched_s,
         "loop_steps": s["cycles"],
         "runtime_cpu_us_per_step": 1e6 * s["loop_cpu_s"] / s["cycles"] if s["cycles"] else None,
+        "telemetry_write_us_p50": tel_p50,
+        "telemetry_write_us_p99": tel_p99,
         "loop_frames_lost": s["frames_lost"],
         "loop_watchdog_trips": len(s["watchdog_trips"]),
         "loop_link": "serial over a pty, echodrive emulate --mode lockstep",

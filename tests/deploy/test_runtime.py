@@ -219,6 +219,28 @@ def test_watchdog_stops_after_silence_and_resumes_when_frames_return():
     assert t_stop - port.sent[i2][0] >= FAST.watchdog_timeout_s
 
 
+def test_frames_that_keep_arriving_invalid_still_trip_the_watchdog():
+    stuck = (0, 0, 0, int(SensorStatus.STUCK), 0, 0, 0)
+    script = [frame(1)]
+    for seq in range(2, 32):
+        script += [("silence", 0.005), frame(seq, status=stuck)]
+    port = FakePort([*script, frame(32)])
+    loop, _, policy = run_loop(port, limits=RunLimits(max_steps=2))
+    assert loop.stats.frames_invalid == 30
+    assert len(policy.seen) == 2
+    (trip,) = loop.stats.watchdog_trips
+    assert trip.silent_s >= FAST.watchdog_timeout_s
+    assert Action.STOP in [c.action for c in port.commands()[1:-1]]
+
+
+def test_duration_limit_ends_the_run():
+    port = FakePort([])
+    t0 = time.monotonic()
+    _, reason, _ = run_loop(port, limits=RunLimits(duration_s=0.2))
+    assert reason is StopReason.DURATION
+    assert time.monotonic() - t0 >= 0.2
+
+
 def test_no_watchdog_trip_before_the_first_frame():
     port = FakePort([("silence", 0.15), frame(1)])
     loop, _, _ = run_loop(port, limits=RunLimits(max_steps=1))
