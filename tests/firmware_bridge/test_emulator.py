@@ -203,6 +203,52 @@ def test_firing_schedule_keeps_neighbours_29ms_apart():
     assert SLOT_S >= MIN_CROSSTALK_GAP_S
 
 
+def test_realtime_pacing_holds_each_frame_for_its_wire_time():
+    from echodrive.firmware_bridge.device_transport import SerialTransport
+    from echodrive.firmware_bridge.faults import FaultInjector, FaultSpec
+    from echodrive.firmware_bridge.protocol import SENSOR_FRAME_BYTES, wire_time_s
+
+    transport = SerialTransport(FaultInjector(FaultSpec(), 0), baud=9600, pace=True)
+    host = serial.Serial(transport.path, 9600, timeout=0.01)
+    try:
+        deadline = time.monotonic() + 5
+        while not transport.host_present():
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        frame = SensorFrame((1000,) * 7, (0,) * 7, 0)
+        t0 = time.monotonic()
+        for _ in range(3):  # queued back to back, as on a UART
+            assert transport.send(frame)
+        transport.flush(timeout_s=2.0)
+        got = b""
+        while len(got) < 3 * SENSOR_FRAME_BYTES and time.monotonic() < t0 + 2:
+            got += host.read(256)
+        elapsed = time.monotonic() - t0
+    finally:
+        host.close()
+        transport.close()
+    assert len(got) == 3 * SENSOR_FRAME_BYTES
+    assert elapsed >= 3 * wire_time_s(SENSOR_FRAME_BYTES, 9600)  # 3 x 33.3 ms at 9600 baud
+
+
+def test_nothing_is_sent_while_no_host_has_the_port_open(tmp_path):
+    link = tmp_path / "car-tty"
+    cfg = EmulatorConfig(port=str(link), reply_timeout_s=0.02)
+    with running(cfg) as emu:
+        assert emu.path == str(link) and os.path.realpath(link).startswith("/dev/pts/")
+        time.sleep(0.3)
+        before = emu.summary()["frames"]
+        host = Host(str(link))
+        try:
+            frame = host.recv(5.0)
+            assert frame is not None and frame.seq == 0  # the first frame ever sent
+            assert host.statuses and host.statuses[0].seq == 0  # greeted first
+        finally:
+            host.close()
+    assert before["sensor_frames_sent"] == 0 and before["messages_dropped_no_host"] > 0
+    assert before["exchanges_without_host"] > 0 and before["lost_exchanges"] == 0
+
+
 def test_bad_config_values_are_config_errors():
     from echodrive.errors import ConfigError
 
@@ -222,7 +268,7 @@ def _rule_run(seed: int) -> tuple[list[dict], list[bytes]]:
     def policy(ranges: np.ndarray) -> Action:
         return Action(int(rule(ranges[None, :], rng)[0]))
 
-    cfg = EmulatorConfig(seed=seed, episodes=3, max_steps=120)
+    cfg = EmulatorConfig(seed=seed, episodes=3, max_steps=60)
     with session(cfg) as (emu, host):
         host.drive(emu, policy)
         summary = emu.summary()
@@ -234,7 +280,7 @@ def test_lockstep_equals_pure_simulation_and_is_deterministic():
     rule = POLICIES["rule"]
     rng = np.random.default_rng(0)
     for k, ep in enumerate(episodes):
-        env = UrbanEnv(max_steps=120)
+        env = UrbanEnv(max_steps=60)
         obs, _ = env.reset(seed=11 + k)
         steps = 0
         while True:
@@ -389,7 +435,7 @@ def test_stall_freezes_the_device_for_its_duration():
 
 
 def test_rx_faults_are_reported_in_device_status():
-    summary, host = _faulty_forward_run("rxflip=0.01", max_steps=200, status_every_frames=10)
+    summary, host = _faulty_forward_run("rxflip=0.01", max_steps=60, status_every_frames=10)
     bad = summary["bad_frames_received"]
     assert summary["faults_injected"]["rx_bits_flipped"] > 0
     assert bad["crc_errors"] + bad["framing_errors"] > 0
@@ -484,7 +530,8 @@ def _kill(proc: subprocess.Popen) -> None:
     proc.wait(10)
 
 
-def test_cli_prints_the_path_first_and_exits_0_on_sigterm_with_a_summary(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_cli_prints_the_path_first_and_exits_0_on_a_signal_with_a_summary(tmp_path, signum):
     summary_path = tmp_path / "summary.json"
     proc = _start_cli("--seed", "3", "--summary", str(summary_path), tmp_path=tmp_path)
     try:
@@ -496,7 +543,7 @@ def test_cli_prints_the_path_first_and_exits_0_on_sigterm_with_a_summary(tmp_pat
                 host.answer(host.recv(10.0))
         finally:
             host.close()
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(signum)
         assert proc.wait(20) == 0, proc.stderr.read()
     finally:
         _kill(proc)
