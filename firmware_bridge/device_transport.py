@@ -344,7 +344,7 @@ class SerialTransport(DeviceTransport):
             # lose these bytes too. The tail of the frame is gone, so the host
             # must resynchronise at the next delimiter.
             self.units_dropped_full += 1
-            self.injector.wire_reset()
+            self.injector.wire_truncated()
 
     def host_present(self) -> bool:
         """A host has the pty open (and has had it for HOST_SETTLE_S); probes the master."""
@@ -495,11 +495,15 @@ class CanTransport(DeviceTransport):
                 )
                 out.append((garbage, _can_bits(garbage)))
             kept = []
+            damaged = False
             for frame in frames:
-                data, dropped = inj.corrupt_payload(bytes(frame.data))
+                data, dropped, corrupted = inj.corrupt_payload(bytes(frame.data))
+                damaged |= corrupted
                 if not dropped:
                     frame.data = bytearray(data)
                     kept.append(frame)
+            if damaged:  # the host drops the whole message (CRC-8, alive counter, parts)
+                inj.counters.frames_undeliverable += 1
             frames = kept
         out.extend((frame, _can_bits(frame)) for frame in frames)
         return out

@@ -264,6 +264,8 @@ class DeviceEmulator:
         self.injector = FaultInjector(config.faults, config.seed)
         if config.faults.disconnect is not None and config.link_kind is LinkKind.CAN_VIRTUAL:
             raise ConfigError("fault spec: disconnect_at needs a pty link, not can-virtual")
+        if config.faults.rx_bytes_faulty and config.link_kind is not LinkKind.SERIAL:
+            raise ConfigError("fault spec: rxdrop/rxflip act on serial bytes; not for CAN links")
         self.env = UrbanEnv(
             config.scenario,
             max_steps=config.max_steps,

@@ -347,11 +347,16 @@ class FaultInjector:
         """A fresh port: the host's decoder starts empty, as if at a delimiter."""
         self._wire_at_delimiter = True
 
-    def corrupt_payload(self, payload: bytes) -> tuple[bytes, bool]:
-        """Flip bits in one CAN payload; ``(payload, dropped)`` where dropped loses the frame.
+    def wire_truncated(self) -> None:
+        """A frame's tail was lost (host not reading): the next frame merges with it."""
+        self._wire_at_delimiter = False
+
+    def corrupt_payload(self, payload: bytes) -> tuple[bytes, bool, bool]:
+        """Damage one CAN payload: ``(payload, dropped, corrupted)``.
 
         On CAN a frame is all or nothing, so a "dropped byte" loses the whole
         frame: it is dropped with probability ``1 - (1 - drop_p) ** len``.
+        The caller counts undeliverable messages (a message spans frames).
         """
         spec = self.spec
         c = self.counters
@@ -360,10 +365,9 @@ class FaultInjector:
             c.frames_corrupted += 1
             c.bytes_dropped += drops
             c.bits_flipped += flips
-            c.frames_undeliverable += 1
         if drops:
-            return payload, True
-        return body, False
+            return payload, True, True
+        return body, False, bool(flips)
 
     def burst_payloads(self) -> list[bytes]:
         """Garbage CAN payloads (8 random bytes each) to send before a frame, maybe none."""

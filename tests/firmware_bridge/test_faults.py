@@ -191,9 +191,21 @@ def test_delay_stays_inside_its_jitter_band_and_is_counted():
 
 def test_can_payload_faults_lose_whole_frames_on_drop():
     inj = FaultInjector(parse_fault_spec("drop=0.05"), 0)
-    lost = sum(inj.corrupt_payload(bytes(8))[1] for _ in range(2000))
-    assert lost == inj.counters.frames_undeliverable > 0
+    results = [inj.corrupt_payload(bytes(8)) for _ in range(2000)]
+    lost = sum(dropped for _, dropped, _ in results)
+    assert lost == inj.counters.frames_corrupted > 0
     assert abs(lost / 2000 - (1 - 0.95**8)) < 0.05
+
+
+def test_can_payload_flips_keep_the_frame_and_change_its_bits():
+    inj = FaultInjector(parse_fault_spec("flip=0.01"), 0)
+    flipped = 0
+    for _ in range(1000):
+        data, dropped, corrupted = inj.corrupt_payload(bytes(8))
+        assert not dropped and len(data) == 8
+        assert corrupted == (data != bytes(8))
+        flipped += sum(bin(b).count("1") for b in data)
+    assert flipped == inj.counters.bits_flipped > 0
 
 
 def test_triggers_count_seconds_or_frames():
