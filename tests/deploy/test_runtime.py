@@ -346,21 +346,64 @@ def echodrive(*args: str) -> list[str]:
     return [sys.executable, "-m", "echodrive", *map(str, args)]
 
 
-def _build(tmp: Path, algo: str, name: str) -> Path:
-    run_dir, out = tmp / f"{algo}-run", tmp / f"{algo}-export"
-    for cmd in (
-        echodrive("train", "--algo", algo, "--iterations", 20, "--seed", 0, "--out", run_dir),
-        echodrive("export", run_dir, "--out", out),
-    ):
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=ENV)
-        assert done.returncode == 0, done.stderr
-    return out / name
+# Models are written with the exporter's own file formats from seeded weights:
+# the runtime needs valid files, not good policies, and training one through
+# the CLI costs a minute on a loaded two-core CI box (the export tests do that).
+MODEL_METADATA = {
+    "algorithm": "test",
+    "iterations": 0,
+    "seed": 0,
+    "scenario": "urban",
+    "scenario_hash": "0" * 64,
+}
 
 
 @pytest.fixture(scope="session")
 def table_model(tmp_path_factory) -> Path:
-    """A Q-learning table through the real CLI (train 20 iterations, export)."""
-    return _build(tmp_path_factory.mktemp("table"), "q-learning", "qtable.npz")
+    """A ``qtable.npz`` of a seeded random Q-table, written by the exporter's table writer."""
+    from echodrive.deploy.discretize import DEFAULT_BIN_EDGES_M, num_states
+    from echodrive.deploy.policy import make_metadata, table_arrays, table_npz_bytes
+
+    q = np.random.default_rng(0).normal(size=(num_states(DEFAULT_BIN_EDGES_M), len(Action)))
+    arrays = table_arrays(q, DEFAULT_BIN_EDGES_M, make_metadata(**MODEL_METADATA))
+    path = tmp_path_factory.mktemp("table") / "qtable.npz"
+    path.write_bytes(table_npz_bytes(arrays))
+    return path
+
+
+@pytest.fixture(scope="session")
+def onnx_model(tmp_path_factory) -> Path:
+    """A ``policy.onnx`` MLP (7 -> 16 -> 4, seeded weights) in the exporter's graph contract."""
+    onnx = pytest.importorskip("onnx")
+    from echodrive.deploy.policy import ONNX_INPUT, ONNX_OUTPUT, make_metadata
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(1)
+    weights = {
+        "w1": rng.normal(size=(7, 16)).astype(np.float32),
+        "b1": rng.normal(size=16).astype(np.float32),
+        "w2": rng.normal(size=(16, 4)).astype(np.float32),
+        "b2": rng.normal(size=4).astype(np.float32),
+    }
+    graph = helper.make_graph(
+        [
+            helper.make_node("Gemm", [ONNX_INPUT, "w1", "b1"], ["h"]),
+            helper.make_node("Relu", ["h"], ["r"]),
+            helper.make_node("Gemm", ["r", "w2", "b2"], [ONNX_OUTPUT]),
+        ],
+        "policy",
+        [helper.make_tensor_value_info(ONNX_INPUT, TensorProto.FLOAT, ["batch", 7])],
+        [helper.make_tensor_value_info(ONNX_OUTPUT, TensorProto.FLOAT, ["batch", 4])],
+        [numpy_helper.from_array(v, k) for k, v in weights.items()],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    for key, value in make_metadata(**MODEL_METADATA).items():
+        model.metadata_props.add(key=key, value=json.dumps(value))
+    onnx.checker.check_model(model, full_check=True)
+    path = tmp_path_factory.mktemp("onnx") / "policy.onnx"
+    path.write_bytes(model.SerializeToString())
+    return path
 
 
 @contextlib.contextmanager
@@ -393,11 +436,12 @@ def run_cli(*args, timeout: float = PROC_TIMEOUT_S) -> subprocess.CompletedProce
     )
 
 
-@pytest.mark.parametrize("link_kind", ["serial", "can"])
-def test_normal_run_against_the_emulator_on_a_pty(link_kind, table_model, tmp_path):
+@pytest.mark.parametrize(("link_kind", "model"), [("serial", "onnx_model"), ("can", "table_model")])
+def test_normal_run_against_the_emulator_on_a_pty(link_kind, model, request, tmp_path):
+    model_path = request.getfixturevalue(model)
     tel, summ = tmp_path / "t.jsonl", tmp_path / "s.json"
     with emulator(tmp_path, "--link-kind", link_kind, "--seed", "3") as (url, emu_summary):
-        out = run_cli("--model", table_model, "--link", url, "--max-steps", 300,
+        out = run_cli("--model", model_path, "--link", url, "--max-steps", 300,
                       "--telemetry", tel, "--summary", summ)  # fmt: skip
     assert out.returncode == 0, out.stderr
     s = json.loads(summ.read_text())
@@ -409,7 +453,7 @@ def test_normal_run_against_the_emulator_on_a_pty(link_kind, table_model, tmp_pa
     assert emu["world_steps"] == emu["commands_applied"] >= 300 - emu["stale_commands"]
     run = read_telemetry(tel).runs[0]
     assert len(run.t_s) == 300
-    policy = load_policy(table_model)
+    policy = load_policy(model_path)
     assert run.actions.tolist() == policy.act_batch(run.ranges_m).tolist()
     np.testing.assert_allclose(run.q_values, policy.q_values_batch(run.ranges_m), rtol=1e-6)
     # ... and the CLI summarises and plots what was recorded.
@@ -465,10 +509,12 @@ def test_watchdog_stops_the_car_while_the_emulator_stalls(table_model, tmp_path)
     assert kinds.index("watchdog_trip") < kinds.index("watchdog_clear")
 
 
-def test_reconnects_within_a_second_after_the_port_returns(table_model, tmp_path):
+@pytest.mark.parametrize("link_kind", ["serial", "can"])
+def test_reconnects_within_a_second_after_the_port_returns(link_kind, table_model, tmp_path):
     summ = tmp_path / "s.json"
     down_s = 0.5
-    with emulator(tmp_path, "--faults", f"disconnect_at=60f:{down_s}") as (url, _):
+    faults = f"disconnect_at=60f:{down_s}"
+    with emulator(tmp_path, "--link-kind", link_kind, "--faults", faults) as (url, _):
         out = run_cli("--model", table_model, "--link", url, "--max-steps", 200, "--summary", summ)
     assert out.returncode == 0, out.stderr
     s = json.loads(summ.read_text())
