@@ -1,0 +1,93 @@
+"""The loop without faults agrees with pure simulation, over serial and over CAN (slcan)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from conftest import cli
+
+from echodrive.hil import HilSpec, run_hil
+
+SEEDS = (10_000, 10_001, 10_002)
+
+
+def _evaluate(model, seeds) -> dict:
+    res = cli("evaluate", model, "--seeds", f"{seeds[0]}-{seeds[-1]}", "--json")
+    assert res.returncode == 0, res.stderr[-2000:]
+    return json.loads(res.stdout)
+
+
+@pytest.mark.parametrize(
+    ("link_kind", "model_fixture"), [("serial", "onnx_model"), ("can", "table_model")]
+)
+def test_no_faults_loses_nothing_and_matches_evaluate(
+    link_kind, model_fixture, request, tmp_path, needs_emulator
+):
+    model = request.getfixturevalue(model_fixture)
+    s = run_hil(
+        HilSpec(model=model, link_kind=link_kind, seed=SEEDS[0], episodes=len(SEEDS)), tmp_path
+    )
+    f = s["frames"]
+    assert f["sensor_lost"] == 0 and f["sensor_corrupt_detected"] == 0
+    assert f["commands_bad_at_device"] == 0
+    # Every frame the device sent reached the host; at most the last is still in flight.
+    assert 0 <= f["sensor_sent_by_device"] - f["sensor_received_by_host"] <= 1
+    assert s["watchdog_trips_device"] == 0
+    # The device exits after its episodes; the runtime's only trip may be that final loss.
+    run = json.loads((tmp_path / "runtime_summary.json").read_text())
+    assert all(t["link_down"] and t["stopped_s"] is None for t in run["watchdog_trips"])
+    assert len(run["watchdog_trips"]) <= 1
+
+    ev = _evaluate(model, SEEDS)
+    emu = json.loads((tmp_path / "emulator_summary.json").read_text())["episodes"]
+    assert [e["seed"] for e in emu] == list(SEEDS)
+    assert [e["outcome"].lower() for e in emu] == [e["outcome"].lower() for e in ev["episodes"]]
+    assert [e["steps"] for e in emu] == [e["steps"] for e in ev["episodes"]]
+    assert (s["tp"], s["fp"], s["fn"]) == (ev["tp"], ev["fp"], ev["fn"])
+    assert s["f1"] == pytest.approx(ev["f1"], abs=0.01)
+
+
+def test_hil_cli_prints_summary_json(onnx_model, tmp_path, needs_emulator):
+    res = cli(
+        "hil",
+        "--model",
+        onnx_model,
+        "--link-kind",
+        "serial",
+        "--steps",
+        300,
+        "--json",
+        "--out",
+        tmp_path,
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    s = json.loads(res.stdout.strip().splitlines()[-1])
+    assert s["steps"] == 300
+    for key in (
+        "crashes",
+        "f1",
+        "frames",
+        "watchdog_trips_host",
+        "latency_us_p50",
+        "latency_us_p99",
+    ):
+        assert key in s
+
+
+def test_hil_cli_bad_model_exits_2(tmp_path):
+    res = cli("hil", "--model", tmp_path / "missing.onnx", "--steps", 10)
+    assert res.returncode == 2 and "missing.onnx" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_real_port_loop(real_link, onnx_model, tmp_path):
+    """With --link, drive the real device for 200 cycles: nothing lost, nothing crashed."""
+    if real_link is None:
+        pytest.skip("give --link URL to run against a real device")
+    summ = tmp_path / "s.json"
+    res = cli(
+        "run", "--model", onnx_model, "--link", real_link, "--max-steps", 200, "--summary", summ
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    s = json.loads(summ.read_text())
+    assert s["cycles"] == 200 and s["frames_lost"] == 0 and s["frames_invalid"] == 0

@@ -1,0 +1,47 @@
+"""The runtime killed with SIGKILL: the device watchdog stops the motors within 250 ms (realtime)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+from echodrive.hil import STARTUP_TIMEOUT_S, _read_announcement, _stop, link_url
+
+DEVICE_WATCHDOG_S = 0.25  # [s] issue: motors stop within 250 ms of the last valid command
+CHECK_SLACK_S = 0.05  # [s] the device checks its watchdog once per 10 ms tick; shared cores
+
+
+def test_sigkill_runtime_device_watchdog_stops_motors(onnx_model, tmp_path, needs_emulator):
+    summary = tmp_path / "emu.json"
+    emu = subprocess.Popen(
+        [sys.executable, "-m", "echodrive", "emulate", "--mode", "realtime", "--seed", "3",
+         "--summary", str(summary)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    run = None
+    try:
+        url = link_url(_read_announcement(emu, STARTUP_TIMEOUT_S), 115200)
+        run = subprocess.Popen(
+            [sys.executable, "-m", "echodrive", "run", "--model", str(onnx_model), "--link", url],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        time.sleep(3.0)  # start-up, then a couple of seconds of 10 Hz driving
+        assert run.poll() is None, "the runtime died on its own"
+        run.send_signal(signal.SIGKILL)
+        run.wait(timeout=10)
+        time.sleep(1.0)
+        assert _stop(emu) == 0
+    finally:
+        _stop(run)
+        _stop(emu)
+        for stream in (emu.stdout, emu.stderr):
+            stream.close()
+    s = json.loads(summary.read_text())
+    assert s["frames"]["commands_applied"] > 5  # it really was driving
+    trips = s["watchdog"]["trips"]
+    assert len(trips) == 1
+    assert DEVICE_WATCHDOG_S <= trips[0]["latency_s"] <= DEVICE_WATCHDOG_S + CHECK_SLACK_S
+    assert s["watchdog"]["state"] == "TRIPPED"
