@@ -11,7 +11,8 @@ rollouts with random actions, half uniform in ``[RANGE_MIN_M, RANGE_MAX_M]``)
 by loading the written bytes with the car's own loader, and records it in
 ``export_report.json``. Files are built in a hidden staging folder inside the
 output folder and renamed into place only when every check has passed, so a
-failed export leaves no policy file behind (only the report, saying why).
+failed export leaves no policy file behind, only ``export_report.failed.json``
+saying why (a previous export's files and report in the folder stay as they were).
 
 The ONNX exporter is ``torch.onnx.export(dynamo=True)``: the TorchScript
 exporter (``dynamo=False``) is deprecated since torch 2.9 and slated for
@@ -64,6 +65,7 @@ ONNX_FILE = "policy.onnx"
 NPZ_FILE = "qtable.npz"
 HEADER_FILE = "qtable.h"
 REPORT_FILE = "export_report.json"
+FAILED_REPORT_FILE = "export_report.failed.json"  # written instead when parity fails
 REPORT_FORMAT = "echodrive-export-report"
 FORMATS: tuple[str, ...] = ("onnx", "npz", "header")
 FORMAT_FILES = {"onnx": ONNX_FILE, "npz": NPZ_FILE, "header": HEADER_FILE}
@@ -419,7 +421,10 @@ def export_run(
         if report["passed"]:
             for name in files:
                 os.replace(stage / name, out / name)
-        atomic_write_json(out / REPORT_FILE, report)
+            atomic_write_json(out / REPORT_FILE, report)
+            (out / FAILED_REPORT_FILE).unlink(missing_ok=True)
+        else:  # its own name: a previous export's files and report stay consistent
+            atomic_write_json(out / FAILED_REPORT_FILE, report)
         _fsync_dir(out)
     except BaseException:
         if created:
@@ -430,7 +435,7 @@ def export_run(
     if not report["passed"]:
         raise ModelFormatError(
             f"{art.run_dir}: exported policy failed its parity check; no policy file was "
-            f"written, see {out / REPORT_FILE}"
+            f"written, see {out / FAILED_REPORT_FILE}"
         )
     return report
 

@@ -220,7 +220,9 @@ def _report_metadata(art) -> dict:
     )
 
 
-def test_failed_parity_writes_only_the_report(runs, tmp_path, monkeypatch):
+def test_failed_parity_installs_nothing_and_keeps_the_previous_export(
+    runs, exported, tmp_path, monkeypatch
+):
     real = export.onnx_model_bytes
 
     def perturbed(net, metadata):
@@ -229,12 +231,20 @@ def test_failed_parity_writes_only_the_report(runs, tmp_path, monkeypatch):
             bad.hidden.bias += 0.5
         return real(bad, metadata)
 
-    monkeypatch.setattr(export, "onnx_model_bytes", perturbed)
     dest = tmp_path / "out"
+    shutil.copytree(exported["mlp-sarsa"][0], dest)  # a good export was there before
+    good = {p.name: p.read_bytes() for p in dest.iterdir()}
+    monkeypatch.setattr(export, "onnx_model_bytes", perturbed)
     with pytest.raises(ModelFormatError, match="failed its parity check"):
         export.export_run(runs["mlp-sarsa"], dest, parity_count=2000)
-    assert sorted(p.name for p in dest.iterdir()) == [export.REPORT_FILE]
-    assert _report(dest)["passed"] is False
+    assert sorted(p.name for p in dest.iterdir()) == sorted([*good, export.FAILED_REPORT_FILE])
+    assert all((dest / name).read_bytes() == data for name, data in good.items())
+    failed = json.loads((dest / export.FAILED_REPORT_FILE).read_text())
+    assert failed["passed"] is False and not failed["parity"]["passed"]
+    fresh = tmp_path / "fresh"
+    with pytest.raises(ModelFormatError, match="failed its parity check"):
+        export.export_run(runs["mlp-sarsa"], fresh, parity_count=2000)
+    assert [p.name for p in fresh.iterdir()] == [export.FAILED_REPORT_FILE]
 
 
 def test_table_format_subset(runs, tmp_path):
