@@ -87,16 +87,23 @@ class TabularHyperparameters:
 class MlpHyperparameters:
     """MLP-SARSA (paper, Section II-B and Table 2) with a replay buffer."""
 
-    learning_rate: float = 1e-3  # Adam step size (Table 2 says 0.9: see module doc)
+    #: Adam step size (Table 2 says 0.9: see module doc); 3e-4 learned faster
+    #: than 1e-3 over 3,000 episodes, and Huber loss learned slower than MSE.
+    learning_rate: float = 3e-4
     discount: float = 0.9  # Table 2 says 0.1: see module doc
-    epsilon: EpsilonSchedule = EpsilonSchedule()
-    num_envs: int = 32  # parallel episodes in the vector env
+    epsilon: EpsilonSchedule = EpsilonSchedule(start=0.1, end=0.0, decay_episodes=500)
+    #: Parallel episodes; with one gradient step per vector step, 64 ran ~2.5x
+    #: the env steps/s of 32 and learned about as well per episode.
+    num_envs: int = 64
     hidden: int = 256  # Table 2
     batch_size: int = 64  # Table 2
     buffer_size: int = 10_000  # Table 2, transitions
     learning_starts: int = 1_000  # [transitions] before the first gradient step
     train_every: int = 1  # [vector steps] between gradient steps
     target_update_every: int = 250  # [gradient steps] between target-network copies
+    #: "mse" (Section II-B) or "huber" (quadratic within 1 Q-unit of 100, i.e.
+    #: 100 reward units, linear beyond, so rare -500 surprises do not swamp a step).
+    loss: str = "mse"
     torch_threads: int = 1
 
     def validate(self) -> None:
@@ -110,6 +117,8 @@ class MlpHyperparameters:
             _check_positive(name, getattr(self, name))
         if self.learning_starts < 0:
             raise ConfigError(f"learning_starts must be >= 0, got {self.learning_starts}")
+        if self.loss not in ("mse", "huber"):
+            raise ConfigError(f"loss must be 'mse' or 'huber', got {self.loss!r}")
         if self.batch_size > self.buffer_size:
             raise ConfigError("batch_size must not exceed buffer_size")
 

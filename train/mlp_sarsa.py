@@ -88,6 +88,27 @@ class ReplayBuffer:
         self.pos = int(state["pos"]) % self.capacity
 
 
+def _numpy_views(net: QNetwork) -> tuple[np.ndarray, ...]:
+    """numpy views sharing memory with ``net``'s tensors (in-place updates show through)."""
+    tensors = (
+        net.hidden.weight,
+        net.hidden.bias,
+        net.out.weight,
+        net.out.bias,
+        net.input_offset,
+        net.input_scale,
+        net.output_scale,
+    )
+    return tuple(t.detach().numpy() for t in tensors)
+
+
+def _numpy_q(views: tuple[np.ndarray, ...], obs: np.ndarray) -> np.ndarray:
+    """``QNetwork.forward`` in numpy: same arithmetic, without torch's per-call overhead."""
+    w1, b1, w2, b2, offset, scale, out_scale = views
+    hidden = np.maximum(((obs - offset) * scale) @ w1.T + b1, 0.0)
+    return (hidden @ w2.T + b2) * out_scale
+
+
 class MlpSarsaLearner:
     """The MLP-SARSA learner: features are the raw ranges [m]; scaling is inside the net."""
 
@@ -100,8 +121,11 @@ class MlpSarsaLearner:
         torch.manual_seed(seed)
         self.net = QNetwork(hidden=hp.hidden)
         self.target_net = copy.deepcopy(self.net).eval()
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=hp.learning_rate)
+        # The fused CPU kernel is 2-3x faster than the default for these small tensors.
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=hp.learning_rate, fused=True)
         self.buffer = ReplayBuffer(hp.buffer_size)
+        self._views = _numpy_views(self.net)
+        self._target_views = _numpy_views(self.target_net)
         self.vector_steps = 0
         self.gradient_steps = 0
 
@@ -109,25 +133,31 @@ class MlpSarsaLearner:
         return np.asarray(obs, dtype=np.float32)
 
     def greedy(self, obs: np.ndarray) -> np.ndarray:
-        """Greedy actions of the online network (ties to the lowest action id)."""
-        with torch.inference_mode():
-            return self.net(torch.from_numpy(obs)).argmax(dim=1).numpy()
+        """Greedy actions of the online network (ties to the lowest action id).
+
+        Acting runs on every vector step, so it uses numpy views of the live
+        parameters (Adam updates them in place) instead of a torch call,
+        whose fixed overhead was most of the per-step cost at these sizes.
+        """
+        return _numpy_q(self._views, obs).argmax(axis=1)
 
     def td_targets(self, batch: Transition) -> torch.Tensor:
         """SARSA targets ``r + gamma * Q_target(s', a')`` (no bootstrap after a crash)."""
-        with torch.no_grad():
-            q_next = self.target_net(torch.from_numpy(batch.next_features))
-            a_next = torch.from_numpy(batch.next_actions).unsqueeze(1)
-            bootstrap = q_next.gather(1, a_next).squeeze(1)
-            alive = torch.from_numpy(~batch.terminated).float()
-            return torch.from_numpy(batch.rewards).float() + self.hp.discount * alive * bootstrap
+        q_next = _numpy_q(self._target_views, batch.next_features)
+        bootstrap = q_next[np.arange(len(batch.next_actions)), batch.next_actions]
+        target = batch.rewards + self.hp.discount * np.where(batch.terminated, 0.0, bootstrap)
+        return torch.from_numpy(target.astype(np.float32))
 
     def gradient_step(self, batch: Transition) -> float:
         """One Adam step on the mean squared TD error of ``batch``; returns the loss."""
         target = self.td_targets(batch)
         q = self.net(torch.from_numpy(batch.features))
         q_taken = q.gather(1, torch.from_numpy(batch.actions).unsqueeze(1)).squeeze(1)
-        loss = F.mse_loss(q_taken, target)
+        if self.hp.loss == "huber":  # in units of output_scale, where the net works at O(1)
+            scale = self.net.output_scale
+            loss = F.smooth_l1_loss(q_taken / scale, target / scale) * scale * scale
+        else:
+            loss = F.mse_loss(q_taken, target)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()

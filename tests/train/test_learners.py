@@ -150,14 +150,14 @@ def test_mlp_sarsa_target_uses_a_prime_not_the_max():
         s2, np.zeros(8, np.int64), np.full(8, 5.0, np.float32), s2, a2, np.zeros(8, bool)
     )
     target = learner.td_targets(batch).numpy()
-    np.testing.assert_allclose(target, 5.0 + 0.9 * q_next[np.arange(8), a2], rtol=1e-6)
+    np.testing.assert_allclose(target, 5.0 + 0.9 * q_next[np.arange(8), a2], rtol=1e-5)
     assert not np.allclose(target, 5.0 + 0.9 * q_next.max(axis=1))
     crashed = Transition(s2, batch.actions, batch.rewards, s2, a2, np.ones(8, bool))
     np.testing.assert_allclose(learner.td_targets(crashed).numpy(), 5.0)
 
 
 def test_mlp_gradient_steps_reduce_the_loss_on_a_fixed_batch():
-    learner = _mlp(learning_starts=0)
+    learner = _mlp(learning_starts=0, learning_rate=1e-3)
     rng = np.random.default_rng(2)
     s = rng.uniform(0.1, 4.0, size=(64, 7)).astype(np.float32)
     batch = Transition(
@@ -172,6 +172,25 @@ def test_mlp_gradient_steps_reduce_the_loss_on_a_fixed_batch():
     for _ in range(200):
         last = learner.gradient_step(batch)
     assert last < 0.2 * first
+
+
+def test_numpy_acting_follows_the_live_torch_network():
+    learner = _mlp(learning_starts=0)
+    rng = np.random.default_rng(3)
+    s = rng.uniform(0.02, 4.0, size=(64, 7)).astype(np.float32)
+    batch = Transition(
+        s,
+        rng.integers(0, 4, 64),
+        np.full(64, -500.0, np.float32),
+        s,
+        rng.integers(0, 4, 64),
+        np.ones(64, bool),
+    )
+    for _ in range(3):
+        learner.gradient_step(batch)
+        with torch.no_grad():
+            expected = learner.net(torch.from_numpy(s)).argmax(1).numpy()
+        np.testing.assert_array_equal(learner.greedy(s), expected)
 
 
 def test_replay_buffer_wraps_and_round_trips():
