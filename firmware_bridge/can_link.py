@@ -12,7 +12,13 @@ import time
 
 import can
 from echodrive.firmware_bridge.can_codec import CanDecoder, CanEncoder, Node, frame_ids
-from echodrive.firmware_bridge.link import CanInterface, Link, LinkUrl, open_error
+from echodrive.firmware_bridge.link import (
+    DEFAULT_SEND_TIMEOUT_S,
+    CanInterface,
+    Link,
+    LinkUrl,
+    open_error,
+)
 from echodrive.firmware_bridge.messages import Message
 
 _STD_MASK = 0x7FF  # 11-bit identifiers
@@ -34,6 +40,21 @@ def _bus_kwargs(url: LinkUrl) -> dict:
     if url.interface is CanInterface.VIRTUAL:
         return {"receive_own_messages": False}
     return {}
+
+
+def _bound_slcan_writes(bus: can.BusABC) -> None:
+    """Keep every slcan write under a timeout.
+
+    python-can 4.6 follows each write with pyserial's ``flush()``, a
+    ``tcdrain`` that has no timeout and would hang on a wedged USB adapter;
+    the write itself is already bounded by ``write_timeout``, and draining
+    adds nothing for a message stream, so the drain is skipped. The timeout is
+    also set for python-can's own ``C`` on shutdown.
+    """
+    port = getattr(bus, "serialPortOrig", None)
+    if port is not None:
+        port.flush = lambda: None
+        port.write_timeout = DEFAULT_SEND_TIMEOUT_S
 
 
 class CanLink(Link):
@@ -58,11 +79,14 @@ class CanLink(Link):
             )
         except (can.CanError, OSError, ValueError) as exc:
             raise open_error(url, exc) from exc
+        if url.interface is CanInterface.SLCAN:
+            _bound_slcan_writes(self._bus)
 
     def _send_internal(self, message: Message, timeout: float) -> None:
-        deadline = time.monotonic() + timeout
+        # The same timeout for every frame: python-can's slcan reconfigures the
+        # tty whenever the value changes. The host's messages are single frames.
         for frame in self._encoder.encode(message):
-            self._bus.send(frame, timeout=max(0.0, deadline - time.monotonic()))
+            self._bus.send(frame, timeout=timeout)
 
     def _recv_internal(self, timeout: float) -> Message | None:
         deadline = time.monotonic() + timeout

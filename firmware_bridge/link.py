@@ -43,7 +43,10 @@ from echodrive.errors import ConfigError, LinkError, ProtocolError
 log = logging.getLogger(__name__)
 
 DEFAULT_BAUD = 115_200  # [bit/s] UART rate of serial links and slcan adapters
-DEFAULT_SEND_TIMEOUT_S = 0.1  # [s] a write blocked this long means the device stopped reading
+#: A write blocked this long means the device stopped reading [s]; by then its
+#: 250 ms motor watchdog has stopped the car, so waiting longer gains nothing,
+#: and a loaded Pi can hold a pty or USB write for tens of milliseconds.
+DEFAULT_SEND_TIMEOUT_S = 0.25
 MAX_SETTLE_S = 10.0  # [s] longest wait after opening a port we accept
 SEQ_MODULO = 256  # header sequence numbers are 8 bits
 UPTIME_MODULO_MS = 1 << 32  # Heartbeat.uptime_ms is a uint32 [ms]
