@@ -300,6 +300,16 @@ def test_unplugged_serial_device_makes_recv_and_send_raise_link_error(pty_pair):
     link.close()
 
 
+def test_device_that_stops_reading_makes_send_fail_instead_of_hang(pty_pair):
+    _, path = pty_pair  # nobody ever reads the master: the pty buffer fills up
+    link = open_link(f"serial:{path}")
+    with pytest.raises(LinkError, match="not reading"):
+        for _ in range(100_000):
+            link.send(MotorCommand(0, 0, 0, 0), timeout=0.05)
+    assert link.closed
+    assert 0 < link.counters.frames_sent < 100_000
+
+
 def test_close_is_idempotent_and_a_closed_link_refuses_work(pty_pair):
     _, path = pty_pair
     link = open_link(f"serial:{path}")
