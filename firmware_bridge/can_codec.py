@@ -61,6 +61,7 @@ ALIVE_MODULO = 16  # the alive counter is 4 bits wide
 MAX_DELTA_COUNTER = 3
 
 _HEADER_SIGNALS = ("crc", "alive_counter")
+_NO_ECHO_BIT = int(SensorStatus.NO_ECHO)  # plain int: IntFlag arithmetic is slow
 #: Tuple-valued message fields and the DBC signal name of each element.
 _TUPLE_SIGNALS = {"ranges_mm": "range{}_mm", "status": "status{}"}
 
@@ -196,6 +197,8 @@ def _build_message(spec: _Spec, values: dict[str, int]) -> Message:
 
 def _check_value(spec: _Spec, signal: Any, value: object) -> int:
     """Return ``value`` as an int within the DBC range of ``signal`` or raise ProtocolError."""
+    if type(value) is int and signal.minimum <= value <= signal.maximum:
+        return value  # the common case, kept cheap
     label = _signal_label(spec, signal.name)
     try:
         if isinstance(value, bool):
@@ -220,7 +223,7 @@ def _sensor_problem(values: dict[str, int]) -> str | None:
                 f"SensorFrame.ranges_mm[{i}] = {range_mm} is outside "
                 f"{MIN_RANGE_MM}..{MAX_RANGE_MM} mm and not NO_ECHO_MM ({NO_ECHO_MM})"
             )
-        if status & SensorStatus.NO_ECHO and range_mm != NO_ECHO_MM:
+        if status & _NO_ECHO_BIT and range_mm != NO_ECHO_MM:
             return f"SensorFrame.status[{i}] says NO_ECHO but ranges_mm[{i}] = {range_mm}"
     return None
 
@@ -260,7 +263,10 @@ class CanEncoder:
         for part, payload in zip(parts, payloads, strict=True):
             counter = (self._alive.get(part.frame_id, -1) + 1) % ALIVE_MODULO
             self._alive[part.frame_id] = counter
-            raw = part.encode({**payload, "crc": 0, "alive_counter": counter}, scaling=False)
+            # Every value was range-checked above against the same DBC limits.
+            raw = part.encode(
+                {**payload, "crc": 0, "alive_counter": counter}, scaling=False, strict=False
+            )
             data = bytearray(raw)
             data[0] = frame_crc(part.frame_id, data)
             frames.append(
