@@ -36,7 +36,11 @@ class SerialLink(Link):
         self._queue: collections.deque[Message] = collections.deque()
         if url.settle_s > 0:
             time.sleep(url.settle_s)  # boards that reset on open print boot noise first
-            self._port.reset_input_buffer()
+            try:
+                self._port.reset_input_buffer()
+            except (OSError, serial.SerialException) as exc:
+                self._port.close()
+                raise open_error(url, exc) from exc
 
     def _send_internal(self, message: Message, timeout: float) -> None:
         frame = protocol.encode(message)
