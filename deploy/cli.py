@@ -138,15 +138,10 @@ def _drive(args: argparse.Namespace, stop: threading.Event) -> int:
         error = f"{type(exc).__name__}: {exc}"
         log.critical("unexpected error, motors commanded STOP: %s", error, exc_info=True)
     finally:
-        loop.close()
+        loop.close()  # STOP first, whatever happened
         summary = loop.summary(reason, error=error)
         summary.update(start_s=start_s, ready_monotonic_s=t_start + start_s)
-        if telemetry is not None:
-            end = {k: summary[k] for k in END_EVENT_KEYS}
-            telemetry.write_event(telemetry.now_s(), "end", **end)
-            telemetry.close()
-        if args.summary:
-            write_json_atomic(args.summary, summary)
+        _finish_files(args, telemetry, summary, write_json_atomic)
     log.info(
         "stopped (%s): %d cycles, %d frames lost, %d invalid, %d watchdog trips, %d reconnects",
         summary["stop_reason"],
@@ -157,6 +152,24 @@ def _drive(args: argparse.Namespace, stop: threading.Event) -> int:
         len(summary["reconnects"]),
     )
     return 0 if error is None else 1
+
+
+def _finish_files(args: argparse.Namespace, telemetry, summary: dict, write_json) -> None:
+    """Close telemetry with its ``end`` record, then write the summary; a full or
+    vanished disk is logged, and one failing file does not cost the other."""
+    if telemetry is not None:
+        try:
+            telemetry.write_event(
+                telemetry.now_s(), "end", **{k: summary[k] for k in END_EVENT_KEYS}
+            )
+            telemetry.close()
+        except OSError as exc:
+            log.error("telemetry %s could not be finished: %s", args.telemetry, exc)
+    if args.summary:
+        try:
+            write_json(args.summary, summary)
+        except OSError as exc:
+            log.error("summary %s could not be written: %s", args.summary, exc)
 
 
 def summarize_command(args: argparse.Namespace) -> int:

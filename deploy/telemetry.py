@@ -160,9 +160,11 @@ class TelemetryWriter:
             self._thread.join(timeout=5.0)
         with self._lock:
             if not self._fh.closed:
-                self._fh.flush()
-                os.fsync(self._fh.fileno())
-                self._fh.close()
+                try:
+                    self._fh.flush()
+                    os.fsync(self._fh.fileno())
+                finally:  # a full disk still releases the file
+                    self._fh.close()
 
     def __enter__(self) -> TelemetryWriter:
         return self
