@@ -290,6 +290,7 @@ class CanDecoderStats:
     malformed_frames: int = 0  # wrong DLC, remote or FD frames on our IDs
     out_of_range: int = 0  # CRC-valid frames (or whole sweeps) with a value out of range
     unknown_ids: int = 0  # frames not addressed to this node, extended IDs (ignored)
+    error_frames: int = 0  # CAN error frames the interface reported (bus errors)
 
     @property
     def sequence_errors(self) -> int:
@@ -326,8 +327,11 @@ class CanDecoder:
 
     def feed(self, frame: can.Message) -> Message | None:
         """Take one received frame; return the message it completes, if any."""
+        if frame.is_error_frame:
+            self.stats.error_frames += 1
+            return None
         route = None if frame.is_extended_id else self._routes.get(frame.arbitration_id)
-        if route is None or frame.is_error_frame:
+        if route is None:
             self.stats.unknown_ids += 1
             return None
         spec, part_index, part = route

@@ -112,7 +112,7 @@ class CanLink(Link):
         s = self._decoder.stats
         return {
             "crc_errors": s.crc_errors,
-            "framing_errors": s.malformed_frames,
+            "framing_errors": s.malformed_frames + s.error_frames,
             "seq_gaps": s.seq_gaps,
             "sequence_errors": s.sequence_errors,
             "lost_frames": s.lost_frames,

@@ -266,7 +266,7 @@ class LinkCounters:
     unexpected_received: int = 0  # valid messages a host does not expect (MotorCommand)
     recv_timeouts: int = 0  # recv() calls that returned None
     crc_errors: int = 0
-    framing_errors: int = 0  # serial: bad COBS/short frames; CAN: wrong DLC/remote/FD frames
+    framing_errors: int = 0  # serial: bad COBS/short frames; CAN: bad DLC/remote/FD, error frames
     seq_gaps: int = 0  # messages missing by their seq numbers, per type
     sequence_errors: int = 0  # serial: repeated seq; CAN: alive counter repeated or jumped
     lost_frames: int = 0  # serial: = seq_gaps; CAN: CAN frames missing by alive counter

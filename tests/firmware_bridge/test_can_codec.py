@@ -380,10 +380,12 @@ def test_malformed_and_foreign_frames_are_counted_not_decoded():
     extended = can.Message(arbitration_id=frame_id, is_extended_id=True, data=good.data)
     own = CanEncoder(Node.HOST).encode(MotorCommand(0, 0, 0, 0))[0]
     other = can.Message(arbitration_id=0x7DF, is_extended_id=False, data=bytes(8))
-    for frame in (short, remote, extended, own, other):
+    error = can.Message(arbitration_id=frame_id, is_extended_id=False, is_error_frame=True)
+    for frame in (short, remote, extended, own, other, error):
         assert decoder.feed(frame) is None
     assert decoder.stats.malformed_frames == 2
     assert decoder.stats.unknown_ids == 3
+    assert decoder.stats.error_frames == 1
 
 
 @settings(max_examples=300, deadline=None)
