@@ -288,6 +288,18 @@ def test_endless_garbage_cannot_hold_recv_past_its_deadline(pty_pair):
     assert 0.2 <= elapsed < 2.0
 
 
+def test_pyserial_url_loopback_counts_heartbeats_and_unexpected_messages():
+    with open_link("serial:loop://?baud=9600") as link:
+        link.heartbeat()
+        link.send(MotorCommand(1, 0, 0, answers_seq=3))
+        assert link.recv(timeout=0.2) is None  # what comes back is not a SensorFrame
+        counters = link.counters
+        assert link.last_heartbeat is not None and link.last_heartbeat.seq == 0
+    assert counters.heartbeats_received == 1
+    assert counters.unexpected_received == 1
+    assert counters.frames_received == 2 and counters.sensor_frames == 0
+
+
 def test_unplugged_serial_device_makes_recv_and_send_raise_link_error(pty_pair):
     master, path = pty_pair
     link = open_link(f"serial:{path}")
