@@ -291,7 +291,6 @@ class DeviceEmulator:
         )  # fmt: skip
         self._flags = FaultFlags.NONE
         self._t0 = time.monotonic()
-        self._world_time_s = 0.0  # [s] simulated time (lockstep device clock)
         self._down_until: float | None = None  # [monotonic s] port returns then
         self._stall_done = self._disconnect_done = False
         self._obs = np.zeros(NUM_SENSORS, dtype=np.float32)
@@ -383,7 +382,6 @@ class DeviceEmulator:
         v, omega = self.drive.twist(*self._duty)
         obs, _, terminated, truncated, info = self.env.step_twist(v, omega)
         self._obs = obs
-        self._world_time_s += CONTROL_PERIOD_S
         self._counts["world_steps"] += 1
         if terminated or truncated:
             with self._lock:
@@ -406,12 +404,20 @@ class DeviceEmulator:
         return time.monotonic() - self._t0
 
     def _device_time_us(self) -> int:
-        seconds = self._world_time_s if self.config.mode is Mode.LOCKSTEP else self._elapsed()
+        if self.config.mode is Mode.LOCKSTEP:  # simulated time: deterministic
+            seconds = self._counts["world_steps"] * CONTROL_PERIOD_S
+        else:
+            seconds = self._elapsed()
         return round(seconds * 1e6) & _U32
 
     def _send_sweep(self) -> int | None:
         """Send the current world state as one SENSOR_RANGES frame; its seq, or None if no
         host could receive it."""
+        if not (self.transport.connected and self.transport.host_present()):
+            # Nobody to hear it: no fault draws either, so what the host sees
+            # is exactly what the counters say.
+            self.transport.messages_dropped_no_host += 1
+            return None
         ranges, status = sweep_from_obs(self._obs)
         if self.injector.spec.sensors_faulty:
             sent = self._counts["sensor_frames_sent"]
@@ -453,7 +459,7 @@ class DeviceEmulator:
             self._greeted = arrivals
             self._send_status()
 
-    def _handle(self, messages: list, now: float) -> list[MotorCommand]:
+    def _handle(self, messages: list) -> list[MotorCommand]:
         """Count host messages; return the valid motor commands among them."""
         commands = []
         for m in messages:
@@ -487,8 +493,7 @@ class DeviceEmulator:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
-            now = time.monotonic()
-            for command in self._handle(self.transport.poll(remaining), now):
+            for command in self._handle(self.transport.poll(remaining)):
                 if seq is not None and command.answers_seq == seq:
                     self._apply(command, time.monotonic())
                     self._step_world()
@@ -531,7 +536,7 @@ class DeviceEmulator:
             wait = min(
                 wait, self.watchdog.last_command_s + cfg.watchdog_timeout_s - time.monotonic()
             )
-        for command in self._handle(self.transport.poll(max(0.0, min(wait, 0.05))), now):
+        for command in self._handle(self.transport.poll(max(0.0, min(wait, 0.05)))):
             self._apply(command, time.monotonic())
 
     # -- timed faults ---------------------------------------------------------------------

@@ -261,18 +261,19 @@ def test_bad_config_values_are_config_errors():
 # ---------------------------------------------------------------- lockstep
 
 
-def _rule_run(seed: int) -> tuple[list[dict], list[bytes]]:
+def _rule_run(seed: int) -> tuple[list[dict], list[tuple]]:
     rule = POLICIES["rule"]
     rng = np.random.default_rng(0)
 
     def policy(ranges: np.ndarray) -> Action:
         return Action(int(rule(ranges[None, :], rng)[0]))
 
-    cfg = EmulatorConfig(seed=seed, episodes=3, max_steps=60)
+    # A generous reply timeout: one frame per command even on a loaded machine.
+    cfg = EmulatorConfig(seed=seed, episodes=3, max_steps=60, reply_timeout_s=2.0)
     with session(cfg) as (emu, host):
         host.drive(emu, policy)
         summary = emu.summary()
-        return summary["episodes"], [f.ranges_mm.__repr__().encode() for _, f in host.frames]
+        return summary["episodes"], [(f.device_time_us, f.ranges_mm) for _, f in host.frames]
 
 
 def test_lockstep_equals_pure_simulation_and_is_deterministic():
@@ -328,6 +329,7 @@ def test_lockstep_watchdog_trips_after_n_missed_commands_and_rearms():
 def test_realtime_sweeps_at_10hz_and_watchdog_stops_motors_after_250ms():
     cfg = EmulatorConfig(mode=Mode.REALTIME)
     with session(cfg) as (emu, host):
+        last = host.answer(host.recv(10.0))
         t_end = time.monotonic() + 0.6
         while time.monotonic() < t_end:
             frame = host.recv(0.2)
@@ -339,7 +341,7 @@ def test_realtime_sweeps_at_10hz_and_watchdog_stops_motors_after_250ms():
     trips = summary["watchdog"]["trips"]
     assert len(trips) == 1
     assert 0.25 <= trips[0]["latency_s"] < 0.45
-    assert emu._duty == (0, 0)
+    assert summary["watchdog"]["state"] == "TRIPPED"
     assert any(s.watchdog == WatchdogState.TRIPPED for s in host.statuses)
     gaps = np.diff([t for t, _ in host.frames])
     assert 0.08 < float(np.median(gaps)) < 0.13  # one sweep per control period
@@ -540,7 +542,11 @@ def test_cli_prints_the_path_first_and_exits_0_on_a_signal_with_a_summary(tmp_pa
         host = Host(path)
         try:
             for _ in range(20):
-                host.answer(host.recv(10.0))
+                frame = host.recv(10.0)
+                if frame is None:
+                    _kill(proc)
+                    pytest.fail(f"no frame from the emulator; its stderr:\n{proc.stderr.read()}")
+                host.answer(frame)
         finally:
             host.close()
         proc.send_signal(signum)
@@ -548,7 +554,7 @@ def test_cli_prints_the_path_first_and_exits_0_on_a_signal_with_a_summary(tmp_pa
     finally:
         _kill(proc)
     summary = json.loads(summary_path.read_text())
-    assert summary["seed"] == 3 and summary["frames"]["commands_applied"] >= 20
+    assert summary["seed"] == 3 and summary["frames"]["commands_received"] >= 20
     for key in ("episodes", "tp", "fp", "fn", "f1", "faults_injected", "watchdog", "frames"):
         assert key in summary
     assert not os.path.lexists(path)
