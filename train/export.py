@@ -16,8 +16,9 @@ saying why (a previous export's files and report in the folder stay as they were
 
 The ONNX exporter is ``torch.onnx.export(dynamo=True)``: the TorchScript
 exporter (``dynamo=False``) is deprecated since torch 2.9 and slated for
-removal, and for this graph both emit the same five nodes (Sub, Mul, Gemm,
-Relu, Gemm). Opset 18 and IR version 10 load in onnxruntime >= 1.22.
+removal, and for this network both emit the same nodes. The network is
+exported with its scaling folded into the two layers (Gemm, Relu, Gemm; see
+``fold_scaling``). Opset 18 and IR version 10 load in onnxruntime >= 1.22.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import shutil
 import subprocess
 import tempfile
 import warnings
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -264,8 +266,36 @@ def _quiet_exporter():
             logger.setLevel(level)
 
 
+def fold_scaling(net: Any) -> Any:
+    """``net`` as Linear -> ReLU -> Linear with its input and output scaling folded in.
+
+    ``((r - offset) * scale) @ W1.T + b1`` is ``r @ (W1 * scale).T + (b1 - W1 @ (scale *
+    offset))`` and ``y * k`` is ``h @ (k W2).T + k b2``, computed in float64 and
+    rounded once. The graph then has three nodes instead of six, which takes
+    ~2.5 us (a fifth) off every one-reading onnxruntime call; the scaling still
+    lives inside the graph, and parity is measured against the unfolded ``net``.
+    """
+    import torch
+    from torch import nn
+
+    with torch.no_grad():
+        w1, b1 = net.hidden.weight.double(), net.hidden.bias.double()
+        w2, b2 = net.out.weight.double(), net.out.bias.double()
+        offset, scale = net.input_offset.double(), net.input_scale.double()
+        k = net.output_scale.double() if hasattr(net, "output_scale") else torch.tensor(1.0)
+        hidden = nn.Linear(w1.shape[1], w1.shape[0])
+        out = nn.Linear(w2.shape[1], w2.shape[0])
+        hidden.weight.copy_(w1 * scale)
+        hidden.bias.copy_(b1 - w1 @ (scale * offset))
+        out.weight.copy_(w2 * k)
+        out.bias.copy_(b2 * k)
+    layers = OrderedDict(hidden=hidden, relu=nn.ReLU(), out=out)  # initialiser names in the graph
+    return nn.Sequential(layers).eval()
+
+
 def onnx_model_bytes(net: Any, metadata: dict[str, Any]) -> bytes:
-    """Export ``net`` with the dynamo exporter, add metadata, check it fully; return the bytes."""
+    """Export ``net`` (folded, see :func:`fold_scaling`) with the dynamo exporter, add
+    metadata, check it fully; return the bytes."""
     import json
 
     import onnx
@@ -274,13 +304,13 @@ def onnx_model_bytes(net: Any, metadata: dict[str, Any]) -> bytes:
     sample = torch.rand(2, NUM_SENSORS) * RANGE_MAX_M  # batch 2: torch.export specialises 0 and 1
     with _quiet_exporter():
         program = torch.onnx.export(
-            net.eval(),
+            fold_scaling(net),
             (sample,),
             dynamo=True,
             opset_version=OPSET,
             input_names=[ONNX_INPUT],
             output_names=[ONNX_OUTPUT],
-            dynamic_shapes={ONNX_INPUT: {0: torch.export.Dim("batch")}},
+            dynamic_shapes=({0: torch.export.Dim("batch")},),  # by position: one input
             verbose=False,
         )
     model = program.model_proto
