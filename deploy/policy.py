@@ -32,8 +32,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from echodrive.deploy.discretize import num_states, state_index, validate_edges
 
+from echodrive.deploy.discretize import num_states, state_index, validate_edges
 from echodrive.errors import ConfigError, ModelFormatError
 from echodrive.layout import NUM_SENSORS, Action, sensor_layout
 

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from echodrive.deploy import cheader
 from echodrive.deploy.discretize import state_index
 from echodrive.deploy.policy import (
@@ -49,6 +50,8 @@ from echodrive.deploy.policy import (
     table_arrays,
     table_npz_bytes,
 )
+from echodrive.errors import ConfigError, ModelFormatError
+from echodrive.layout import NUM_SENSORS, RANGE_MAX_M, RANGE_MIN_M
 from echodrive.train.checkpoint import (
     RunArtifacts,
     atomic_write_bytes,
@@ -57,9 +60,6 @@ from echodrive.train.checkpoint import (
     read_config,
 )
 from echodrive.train.config import TABULAR_ALGOS
-
-from echodrive.errors import ConfigError, ModelFormatError
-from echodrive.layout import NUM_SENSORS, RANGE_MAX_M, RANGE_MIN_M
 
 log = logging.getLogger(__name__)
 
@@ -278,6 +278,11 @@ def fold_scaling(net: Any) -> Any:
     import torch
     from torch import nn
 
+    children = sorted(name for name, _ in net.named_children())
+    if children != ["hidden", "out"] or not isinstance(net.hidden, nn.Linear):
+        raise ModelFormatError(
+            f"fold_scaling knows QNetwork as hidden -> ReLU -> out, got layers {children}"
+        )
     with torch.no_grad():
         w1, b1 = net.hidden.weight.double(), net.hidden.bias.double()
         w2, b2 = net.out.weight.double(), net.out.bias.double()

@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
+from onnx import TensorProto, helper, numpy_helper
+
 from echodrive.deploy import cheader
 from echodrive.deploy.discretize import num_states, state_index
 from echodrive.deploy.policy import (
@@ -29,8 +31,6 @@ from echodrive.deploy.policy import (
     table_arrays,
     table_npz_bytes,
 )
-from onnx import TensorProto, helper, numpy_helper
-
 from echodrive.errors import ModelFormatError
 from echodrive.layout import NUM_SENSORS, RANGE_MAX_M, RANGE_MIN_M, Action, sensor_layout
 

@@ -20,14 +20,14 @@ import numpy as np
 import onnx
 import pytest
 import torch
+
 from echodrive.deploy import cheader
 from echodrive.deploy.discretize import state_index
 from echodrive.deploy.policy import NPZ_KEYS, load_policy, table_arrays, table_npz_bytes
-from echodrive.train import export
-from echodrive.train.checkpoint import load_run
-
 from echodrive.errors import ConfigError, ModelFormatError
 from echodrive.layout import SENSOR_ANGLES_DEG
+from echodrive.train import export
+from echodrive.train.checkpoint import load_run
 
 PARITY = 20_000
 CLI_TIMEOUT_S = 300  # [s] training + export on a loaded two-core machine
