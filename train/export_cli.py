@@ -37,7 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--header-q-values",
         action="store_true",
-        help="also put the int16 fixed-point Q-values in qtable.h (4x the greedy table's size)",
+        help="also put the int16 fixed-point Q-values in qtable.h (8x the greedy table's flash: int16 x 4 vs one byte)",
     )
     p.add_argument(
         "--parity-states",
