@@ -14,6 +14,7 @@ import contextlib
 import errno
 import json
 import logging
+import math
 import os
 import select
 import signal
@@ -527,8 +528,11 @@ def test_reconnects_within_a_second_after_the_port_returns(link_kind, table_mode
         out = run_cli("--model", table_model, "--link", url, "--max-steps", 200, "--summary", summ)
     assert out.returncode == 0, out.stderr
     s = json.loads(summ.read_text())
-    rec = max(s["reconnects"], key=lambda r: r["duration_s"])  # slcan may add a short one
-    assert rec["attempts"] >= 2
+    # The longest is the disconnect (slcan may add a short one); never-recovered counts longest.
+    rec = max(
+        s["reconnects"], key=lambda r: math.inf if r["duration_s"] is None else r["duration_s"]
+    )
+    assert rec["attempts"] >= 2 and rec["duration_s"] is not None
     assert down_s * 0.8 <= rec["duration_s"] <= down_s + 1.0
     assert s["cycles"] == 200
     assert "link lost" in out.stderr and "reconnected" in out.stderr
