@@ -41,6 +41,7 @@ class HilSpec:
     seed: int = 0
     episodes: int | None = None  # stop after K episodes instead of `steps`
     baud: int = 115200  # [bit/s]
+    reply_timeout_ms: float = 50.0  # [ms] lockstep: device waits this long for each command
     timeout_s: float = 600.0  # [s] wall-clock cap of the whole run
 
 
@@ -90,6 +91,13 @@ def _stop(proc: subprocess.Popen | None, timeout_s: float = 10.0) -> int | None:
     return proc.returncode
 
 
+def _tail(path: Path, chars: int = 800) -> str:
+    try:
+        return path.read_text(errors="replace").strip()[-chars:]
+    except OSError:
+        return ""
+
+
 def _load(path: Path) -> dict:
     try:
         return json.loads(path.read_text())
@@ -110,52 +118,54 @@ def run_hil(spec: HilSpec, workdir: Path) -> dict:
         stale.unlink(missing_ok=True)
     emu_cmd = _cli("emulate", "--link-kind", spec.link_kind, "--seed", str(spec.seed),
                    "--mode", "realtime" if spec.realtime else "lockstep",
-                   "--baud", str(spec.baud), "--summary", str(emu_sum))  # fmt: skip
+                   "--baud", str(spec.baud), "--summary", str(emu_sum),
+                   "--reply-timeout-ms", str(spec.reply_timeout_ms))  # fmt: skip
     if spec.episodes is not None:
         emu_cmd += ["--episodes", str(spec.episodes)]
     if spec.faults:
         emu_cmd += ["--faults", spec.faults]
     if spec.render:
         emu_cmd += ["--render"]
-    emu = run = None
+    run_cmd = _cli("run", "--model", str(spec.model), "--summary", str(run_sum),
+                   "--telemetry", str(telemetry))  # fmt: skip
+    if spec.episodes is None:
+        run_cmd += ["--max-steps", str(spec.steps)]
     t0 = time.monotonic()
-    try:
-        emu = subprocess.Popen(emu_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        url = link_url(_read_announcement(emu, STARTUP_TIMEOUT_S), spec.baud)
-        run_cmd = _cli("run", "--model", str(spec.model), "--link", url, "--summary", str(run_sum),
-                       "--telemetry", str(telemetry))  # fmt: skip
-        if spec.episodes is None:
-            run_cmd += ["--max-steps", str(spec.steps)]
-        run = subprocess.Popen(
-            run_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    # Logs go to files: an unread stderr pipe fills up and stalls the process.
+    with (
+        open(workdir / "emulator.log", "w") as emu_log,
+        open(workdir / "runtime.log", "w") as run_log,
+    ):
+        run_rc, emu_rc = _run_pair(spec, emu_cmd, run_cmd, emu_log, run_log)
+    if run_rc != 0 or emu_rc != 0:
+        raise EchodriveError(
+            f"HIL processes failed (runtime exit {run_rc}, emulator exit {emu_rc}):\n"
+            f"runtime: {_tail(workdir / 'runtime.log')}\nemulator: {_tail(workdir / 'emulator.log')}"
         )
-        deadline = t0 + spec.timeout_s
-        while time.monotonic() < deadline:
-            if run.poll() is not None:
-                break
+    return merge_summaries(_load(emu_sum), _load(run_sum), time.monotonic() - t0, workdir)
+
+
+def _run_pair(spec: HilSpec, emu_cmd, run_cmd, emu_log, run_log) -> tuple[int | None, int | None]:
+    """Start the emulator, then the runtime on its port; wait; stop both. Exit codes."""
+    emu = run = None
+    try:
+        emu = subprocess.Popen(emu_cmd, stdout=subprocess.PIPE, stderr=emu_log, text=True)
+        url = link_url(_read_announcement(emu, STARTUP_TIMEOUT_S), spec.baud)
+        run = subprocess.Popen([*run_cmd, "--link", url], stdout=subprocess.DEVNULL, stderr=run_log)
+        deadline = time.monotonic() + spec.timeout_s
+        while run.poll() is None:
             if spec.episodes is not None and emu.poll() is not None:
-                time.sleep(0.3)  # let the runtime log the lost port, then stop it
+                time.sleep(0.3)  # the device finished its episodes: let the runtime notice
                 break
+            if time.monotonic() > deadline:
+                raise EchodriveError(f"the HIL run did not finish within {spec.timeout_s:.0f} s")
             time.sleep(0.02)
-        else:
-            raise EchodriveError(f"the HIL run did not finish within {spec.timeout_s:.0f} s")
-        run_rc = _stop(run)
-        emu_rc = _stop(emu)
-        run_err = run.stderr.read() if run.stderr else ""
-        emu_err = emu.stderr.read() if emu.stderr else ""
+        return _stop(run), _stop(emu)
     finally:
         _stop(run)
         _stop(emu)
-        for proc in (run, emu):
-            for stream in (proc.stdout, proc.stderr) if proc is not None else ():
-                if stream is not None:
-                    stream.close()
-    if run_rc not in (0,) or emu_rc not in (0,):
-        raise EchodriveError(
-            f"HIL processes failed (runtime exit {run_rc}, emulator exit {emu_rc}):\n"
-            f"runtime: {run_err.strip()[-800:]}\nemulator: {emu_err.strip()[-800:]}"
-        )
-    return merge_summaries(_load(emu_sum), _load(run_sum), time.monotonic() - t0, workdir)
+        if emu is not None and emu.stdout is not None:
+            emu.stdout.close()
 
 
 _BAD_RX_KEYS = ("crc_errors", "framing_errors", "bad_versions", "unknown_types", "bad_lengths",

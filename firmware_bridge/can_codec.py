@@ -29,6 +29,8 @@ from pathlib import Path
 from typing import Any
 
 import can
+
+from echodrive.errors import ConfigError, ProtocolError
 from echodrive.firmware_bridge.messages import (
     MAX_RANGE_MM,
     MIN_RANGE_MM,
@@ -41,8 +43,6 @@ from echodrive.firmware_bridge.messages import (
     SensorFrame,
     SensorStatus,
 )
-
-from echodrive.errors import ConfigError, ProtocolError
 from echodrive.layout import NUM_SENSORS
 
 DBC_PATH = Path(__file__).with_name("echodrive.dbc")
@@ -139,7 +139,7 @@ def load_database() -> Any:
         import cantools
     except ImportError as exc:  # pragma: no cover - depends on the install
         raise ConfigError(
-            "CAN links need cantools to read echodrive.dbc: pip install 'echodrive[can]'"
+            "CAN links need cantools to read echodrive.dbc: pip install cantools (a base dependency of echodrive)"
         ) from exc
     return cantools.database.load_file(str(DBC_PATH), strict=True)
 

@@ -18,8 +18,8 @@ from __future__ import annotations
 import json
 
 import pytest
-from echodrive.deploy.telemetry import read_telemetry
 
+from echodrive.deploy.telemetry import read_telemetry
 from echodrive.hil import HilSpec, run_hil
 from echodrive.layout import NO_ECHO_M
 

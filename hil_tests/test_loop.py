@@ -26,7 +26,15 @@ def test_no_faults_loses_nothing_and_matches_evaluate(
 ):
     model = request.getfixturevalue(model_fixture)
     s = run_hil(
-        HilSpec(model=model, link_kind=link_kind, seed=SEEDS[0], episodes=len(SEEDS)), tmp_path
+        # A patient device (250 ms per exchange): no exchange may be lost to a busy CPU here.
+        HilSpec(
+            model=model,
+            link_kind=link_kind,
+            seed=SEEDS[0],
+            episodes=len(SEEDS),
+            reply_timeout_ms=250,
+        ),
+        tmp_path,
     )
     f = s["frames"]
     assert f["sensor_lost"] == 0 and f["sensor_corrupt_detected"] == 0

@@ -19,7 +19,7 @@ def test_sigkill_runtime_device_watchdog_stops_motors(onnx_model, tmp_path, need
     emu = subprocess.Popen(
         [sys.executable, "-m", "echodrive", "emulate", "--mode", "realtime", "--seed", "3",
          "--summary", str(summary)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
     )  # fmt: skip
     run = None
     try:
@@ -37,8 +37,7 @@ def test_sigkill_runtime_device_watchdog_stops_motors(onnx_model, tmp_path, need
     finally:
         _stop(run)
         _stop(emu)
-        for stream in (emu.stdout, emu.stderr):
-            stream.close()
+        emu.stdout.close()
     s = json.loads(summary.read_text())
     assert s["frames"]["commands_applied"] > 5  # it really was driving
     trips = s["watchdog"]["trips"]
