@@ -99,9 +99,8 @@ def _drive(args: argparse.Namespace, stop: threading.Event) -> int:
     from echodrive.deploy.policy import load_policy
     from echodrive.deploy.runtime import ControlLoop, RunLimits, StopReason
     from echodrive.deploy.telemetry import TelemetryWriter, write_json_atomic
-    from echodrive.firmware_bridge.link import open_link, parse_link_url
-
     from echodrive.errors import ConfigError
+    from echodrive.firmware_bridge.link import open_link, parse_link_url
 
     t_start = time.monotonic()
     car = load_car_config(args.config)
@@ -177,7 +176,6 @@ def summarize_command(args: argparse.Namespace) -> int:
     import json
 
     from echodrive.deploy.telemetry import plot_telemetry, read_telemetry, summarize
-
     from echodrive.errors import ConfigError
 
     tel = read_telemetry(args.file)

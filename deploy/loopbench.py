@@ -80,6 +80,7 @@ def _stop(proc: subprocess.Popen) -> None:
 def telemetry_write_us(folder: Path, records: int = TELEMETRY_RECORDS) -> tuple[float, float]:
     """p50 and p99 [us] of one ``TelemetryWriter.write_cycle`` to a real file in ``folder``."""
     import numpy as np
+
     from echodrive.deploy.telemetry import TelemetryWriter
 
     q = np.array([1.5, -2.25, 0.125, 3.0], dtype=np.float32)

@@ -29,8 +29,10 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+
 from echodrive.deploy.carconfig import CarConfig
 from echodrive.deploy.telemetry import TelemetryWriter
+from echodrive.errors import LinkError
 from echodrive.firmware_bridge.messages import (
     MAX_RANGE_MM,
     MIN_RANGE_MM,
@@ -39,15 +41,13 @@ from echodrive.firmware_bridge.messages import (
     SensorFrame,
     SensorStatus,
 )
-
-from echodrive.errors import LinkError
 from echodrive.layout import NO_ECHO_M, NUM_SENSORS, Action
 
 log = logging.getLogger(__name__)
 
 POLL_S = 0.05  # [s] longest single recv wait, so stop requests are seen promptly
-LATENCY_BIN_US = 1  # [us] resolution of the whole-run latency histogram
-LATENCY_MAX_US = 100_000  # [us] latencies above this land in the last bin
+LATENCY_MAX_US = 100_000  # [us] latencies above this land in the last (1 us wide) bin
+LATENCY_FOLD_CYCLES = 4096  # latencies kept as a list before folding into the histograms
 _NO_ECHO_BIT = int(SensorStatus.NO_ECHO)  # plain ints: IntFlag arithmetic is slow
 #: Every valid reading [mm] -> metres, as the simulator computes them (then
 #: stored as float32); the no-echo value -> NO_ECHO_M. A dict lookup is both
@@ -128,6 +128,28 @@ class Reconnect:
     duration_s: float | None = None  # [s] lost -> link open again; None: never recovered
 
 
+class LatencyHistogram:
+    """Cycle latencies [us] in 1 us bins: exact percentiles of a long run in fixed memory."""
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(LATENCY_MAX_US + 1, dtype=np.int64)
+
+    def add(self, latencies_us: list[int]) -> None:
+        values = np.minimum(np.asarray(latencies_us, dtype=np.int64), LATENCY_MAX_US)
+        self.counts += np.bincount(values, minlength=len(self.counts))
+
+    def percentile_us(self, q: float) -> float | None:
+        """The ``q``-th percentile [us] (nearest rank), None if empty."""
+        total = int(self.counts.sum())
+        if total == 0:
+            return None
+        rank = max(1, int(np.ceil(q / 100.0 * total)))
+        return float(np.searchsorted(np.cumsum(self.counts), rank))
+
+    def clear(self) -> None:
+        self.counts[:] = 0
+
+
 @dataclass
 class LoopStats:
     """Counters of one run (mutable: the loop updates it every cycle)."""
@@ -141,17 +163,7 @@ class LoopStats:
     link_counters: dict = field(default_factory=dict)  # summed over every link opened
     watchdog_trips: list[WatchdogTrip] = field(default_factory=list)
     reconnects: list[Reconnect] = field(default_factory=list)
-    latency_hist: np.ndarray = field(
-        default_factory=lambda: np.zeros(LATENCY_MAX_US // LATENCY_BIN_US + 1, dtype=np.int64)
-    )
-
-    def latency_percentile_us(self, q: float) -> float | None:
-        """The ``q``-th percentile of cycle latency over the run [us], 1 us resolution."""
-        total = int(self.latency_hist.sum())
-        if total == 0:
-            return None
-        rank = max(1, int(np.ceil(q / 100.0 * total)))
-        return float(np.searchsorted(np.cumsum(self.latency_hist), rank) * LATENCY_BIN_US)
+    latency: LatencyHistogram = field(default_factory=LatencyHistogram)
 
 
 def link_counters(link) -> dict[str, int]:
@@ -186,7 +198,6 @@ class ControlLoop:
     ) -> None:
         self._policy = policy
         self._url = link_url
-        self._car = car
         self._timing = car.timing
         self._duty = car.wire_duty_permille
         self._open_link = open_link
@@ -203,7 +214,8 @@ class ControlLoop:
         self._next_stop_s = 0.0  # [s] when a tripped watchdog re-sends STOP
         self._backoff_s = self._timing.reconnect_backoff_initial_s
         self._next_attempt_s = 0.0
-        self._window: list[int] = []  # latencies [us] since the last status line
+        self._latencies: list[int] = []  # [us] not yet folded into the histograms
+        self._window = LatencyHistogram()  # since the last status line
         self._window_start = (0.0, 0)  # (time, cycles) at the last status line
 
     # -- lifecycle -----------------------------------------------------------
@@ -295,7 +307,9 @@ class ControlLoop:
             return
         latency_us = (time.perf_counter_ns() - t_rx_ns) // 1000
         self.stats.cycles += 1
-        self._window.append(latency_us)
+        self._latencies.append(latency_us)
+        if len(self._latencies) >= LATENCY_FOLD_CYCLES:
+            self._fold_latencies()
         if self._telemetry is not None:
             self._telemetry.write_cycle(
                 self._telemetry.now_s(),
@@ -439,14 +453,16 @@ class ControlLoop:
             self._telemetry.write_event(self._telemetry.now_s(), kind, **fields)
 
     def _maybe_log_status(self) -> None:
-        """Every ``status_period_s``: one log line, and fold latencies into the histogram."""
+        """Every ``status_period_s``: one log line with the window's rate and latency p99."""
         now_s = self.now_s()
         start_s, start_cycles = self._window_start
         if now_s - start_s < self._timing.status_period_s:
             return
-        window = self._flush_latencies()
+        self._fold_latencies()
         rate = (self.stats.cycles - start_cycles) / (now_s - start_s)
-        p99 = f"{np.percentile(window, 99):.0f} us" if window.size else "n/a"
+        p99_us = self._window.percentile_us(99)
+        p99 = "n/a" if p99_us is None else f"{p99_us:.0f} us"
+        self._window.clear()
         s = self.stats
         counters = self._counters()
         log.info(
@@ -464,12 +480,11 @@ class ControlLoop:
             log.warning("no valid sensor frame yet after %.1f s on %s", now_s, self._url)
         self._window_start = (now_s, self.stats.cycles)
 
-    def _flush_latencies(self) -> np.ndarray:
-        window = np.asarray(self._window, dtype=np.int64)
-        self._window = []
-        bins = np.minimum(window // LATENCY_BIN_US, len(self.stats.latency_hist) - 1)
-        self.stats.latency_hist += np.bincount(bins, minlength=len(self.stats.latency_hist))
-        return window
+    def _fold_latencies(self) -> None:
+        if self._latencies:
+            self.stats.latency.add(self._latencies)
+            self._window.add(self._latencies)
+            self._latencies = []
 
     def _counters(self) -> dict[str, int]:
         """Link counters so far: closed links' totals plus the open link's."""
@@ -480,7 +495,7 @@ class ControlLoop:
 
     def summary(self, reason: StopReason, *, error: str | None = None) -> dict:
         """The run's figures as a JSON-ready dict (written by ``--summary``)."""
-        self._flush_latencies()
+        self._fold_latencies()
         s = self.stats
         trips = [*s.watchdog_trips, *([self._trip] if self._trip is not None else [])]
         duration_s = self.now_s()
@@ -500,8 +515,8 @@ class ControlLoop:
             "stops_sent": s.stops_sent,
             "watchdog_trips": [asdict(t) for t in trips],
             "reconnects": [asdict(r) for r in s.reconnects],
-            "latency_us_p50": s.latency_percentile_us(50),
-            "latency_us_p99": s.latency_percentile_us(99),
+            "latency_us_p50": s.latency.percentile_us(50),
+            "latency_us_p99": s.latency.percentile_us(99),
             "link_counters": counters,
             "device_status": asdict(status) if status is not None else None,
             "loop_cpu_s": s.loop_cpu_s,

@@ -25,9 +25,9 @@ from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
-from echodrive.firmware_bridge.messages import NO_ECHO_MM
 
 from echodrive.errors import EchodriveError
+from echodrive.firmware_bridge.messages import NO_ECHO_MM
 from echodrive.layout import ACTION_NAMES, NO_ECHO_M, NUM_SENSORS
 
 FORMAT_NAME = "echodrive-telemetry"

@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from echodrive.deploy.carconfig import CarConfig, MotorConfig, load_car_config
 
+from echodrive.deploy.carconfig import CarConfig, MotorConfig, load_car_config
 from echodrive.errors import ConfigError
 from echodrive.layout import DEFAULT_DUTY_PERMILLE, SENSOR_ANGLES_DEG, Action, sensor_layout
 

@@ -31,8 +31,10 @@ import pytest
 from echodrive.deploy.carconfig import CarConfig, MotorConfig, RuntimeTiming
 from echodrive.deploy.policy import load_policy
 from echodrive.deploy.runtime import (
+    LATENCY_MAX_US,
     ControlLoop,
     FrameFault,
+    LatencyHistogram,
     RunLimits,
     StopReason,
     frame_ranges_m,
@@ -306,6 +308,19 @@ def test_telemetry_records_every_cycle_and_the_watchdog(tmp_path):
     assert s.watchdog_trips == 1 and s.watchdog_stopped_s > 0
 
 
+def test_latency_histogram_gives_nearest_rank_percentiles_in_fixed_memory():
+    values = [*np.random.default_rng(0).integers(0, 2000, size=10_001).tolist(), 10**9]
+    hist = LatencyHistogram()
+    hist.add(values[:5000])
+    hist.add(values[5000:])
+    for q in (50, 99, 100):
+        want = min(np.percentile(values, q, method="inverted_cdf"), LATENCY_MAX_US)
+        assert hist.percentile_us(q) == want
+    assert hist.counts.size == LATENCY_MAX_US + 1
+    hist.clear()
+    assert hist.percentile_us(50) is None
+
+
 def test_status_line_reports_rate_latency_and_counters(caplog):
     timing = RuntimeTiming(
         watchdog_timeout_s=0.05,
@@ -341,6 +356,7 @@ def test_runtime_path_imports_no_torch_pygame_gymnasium_or_numba():
 
 ENV = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
 PROC_TIMEOUT_S = 90.0  # [s] generous: two shared CPU cores, numba may compile
+RUN_BOUND_S = 45.0  # [s] --duration of runs against the emulator, so a stall cannot hang
 
 
 def echodrive(*args: str) -> list[str]:
@@ -410,15 +426,19 @@ def onnx_model(tmp_path_factory) -> Path:
 
 @contextlib.contextmanager
 def emulator(tmp_path: Path, *args: str):
-    """``echodrive emulate`` in lockstep; yields (link URL, summary path); always stopped."""
-    summary = tmp_path / "emulator.json"
+    """``echodrive emulate`` in lockstep; yields (link URL, summary path); always stopped.
+
+    Its log goes to a file: an unread stderr pipe fills up and stalls the emulator.
+    """
+    summary, log_path = tmp_path / "emulator.json", tmp_path / "emulator.log"
     cmd = echodrive("emulate", "--mode", "lockstep", "--summary", summary, *args)
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV)
+    with open(log_path, "wb") as log_file:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log_file, env=ENV)
     try:
         ready, _, _ = select.select([proc.stdout], [], [], PROC_TIMEOUT_S)
         assert ready, "the emulator announced no port"
         kind, _, path = proc.stdout.readline().decode().strip().partition(" ")
-        assert path, proc.stderr.read().decode()
+        assert path, log_path.read_text()
         yield ("serial:" if kind == "serial" else "can:slcan:") + path, summary
     finally:
         if proc.poll() is None:
@@ -429,7 +449,6 @@ def emulator(tmp_path: Path, *args: str):
             proc.kill()
             proc.wait()
         proc.stdout.close()
-        proc.stderr.close()
 
 
 def run_cli(*args, timeout: float = PROC_TIMEOUT_S) -> subprocess.CompletedProcess:
@@ -438,14 +457,22 @@ def run_cli(*args, timeout: float = PROC_TIMEOUT_S) -> subprocess.CompletedProce
     )
 
 
+def run_against_emulator(tmp_path: Path, *args) -> subprocess.CompletedProcess:
+    """``echodrive run`` bounded by ``--duration`` (a stalled device fails, not hangs)."""
+    out = run_cli(*args, "--duration", RUN_BOUND_S)
+    log_path = tmp_path / "emulator.log"
+    emulator_log = log_path.read_text()[-3000:] if log_path.exists() else ""
+    assert out.returncode == 0, f"{out.stderr}\n--- emulator log ---\n{emulator_log}"
+    return out
+
+
 @pytest.mark.parametrize(("link_kind", "model"), [("serial", "onnx_model"), ("can", "table_model")])
 def test_normal_run_against_the_emulator_on_a_pty(link_kind, model, request, tmp_path):
     model_path = request.getfixturevalue(model)
     tel, summ = tmp_path / "t.jsonl", tmp_path / "s.json"
     with emulator(tmp_path, "--link-kind", link_kind, "--seed", "3") as (url, emu_summary):
-        out = run_cli("--model", model_path, "--link", url, "--max-steps", 300,
-                      "--telemetry", tel, "--summary", summ)  # fmt: skip
-    assert out.returncode == 0, out.stderr
+        run_against_emulator(tmp_path, "--model", model_path, "--link", url,
+                             "--max-steps", 300, "--telemetry", tel, "--summary", summ)  # fmt: skip
     s = json.loads(summ.read_text())
     assert (s["stop_reason"], s["cycles"], s["frames_invalid"]) == ("max_steps", 300, 0)
     assert s["crc_errors"] == 0
@@ -505,9 +532,8 @@ def test_normal_run_over_can_virtual_in_process(table_model):
 def test_watchdog_stops_the_car_while_the_emulator_stalls(table_model, tmp_path):
     tel, summ = tmp_path / "t.jsonl", tmp_path / "s.json"
     with emulator(tmp_path, "--faults", "stall=50f:0.6") as (url, _):
-        out = run_cli("--model", table_model, "--link", url, "--max-steps", 150,
-                      "--telemetry", tel, "--summary", summ)  # fmt: skip
-    assert out.returncode == 0, out.stderr
+        out = run_against_emulator(tmp_path, "--model", table_model, "--link", url,
+                                   "--max-steps", 150, "--telemetry", tel, "--summary", summ)  # fmt: skip
     s = json.loads(summ.read_text())
     trip = max(s["watchdog_trips"], key=lambda t: t["stopped_s"])  # a loaded CI box may add more
     assert trip["silent_s"] >= 0.2 and not trip["link_down"]
@@ -525,8 +551,9 @@ def test_reconnects_within_a_second_after_the_port_returns(link_kind, table_mode
     down_s = 0.5
     faults = f"disconnect_at=60f:{down_s}"
     with emulator(tmp_path, "--link-kind", link_kind, "--faults", faults) as (url, _):
-        out = run_cli("--model", table_model, "--link", url, "--max-steps", 200, "--summary", summ)
-    assert out.returncode == 0, out.stderr
+        out = run_against_emulator(
+            tmp_path, "--model", table_model, "--link", url, "--max-steps", 200, "--summary", summ
+        )
     s = json.loads(summ.read_text())
     # The longest is the disconnect (slcan may add a short one); never-recovered counts longest.
     rec = max(
@@ -592,7 +619,8 @@ def test_signal_sends_stop_flushes_telemetry_and_exits_0(signum, table_model, tm
     tel, summ = tmp_path / "t.jsonl", tmp_path / "s.json"
     cmd = echodrive("run", "--model", table_model, "--link", f"serial:{device.path}",
                     "--telemetry", tel, "--summary", summ)  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=ENV)
+    with open(tmp_path / "run.log", "wb") as log_file:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, env=ENV)
     try:
         device.drive(20)
         proc.send_signal(signum)
@@ -602,7 +630,6 @@ def test_signal_sends_stop_flushes_telemetry_and_exits_0(signum, table_model, tm
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-        proc.stderr.close()
         device.close()
     assert code == 0
     last = device.commands[-1]
@@ -631,19 +658,19 @@ def test_car_without_the_training_stack_runs(table_model, tmp_path):
     device = PtyDevice()
     cmd = [sys.executable, "-c", code, "run", "--model", str(table_model),
            "--link", f"serial:{device.path}", "--max-steps", "5"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=ENV)
+    log_path = tmp_path / "run.log"
+    with open(log_path, "wb") as log_file:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, env=ENV)
     try:
-        with contextlib.suppress(AssertionError):  # if it fails, exit code and stderr say why
+        with contextlib.suppress(AssertionError):  # if it fails, exit code and log say why
             device.drive(5, timeout_s=30)
         code_ = proc.wait(timeout=30)
-        err = proc.stderr.read().decode()
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-        proc.stderr.close()
         device.close()
-    assert code_ == 0, err
+    assert code_ == 0, log_path.read_text()
     assert device.commands[-1].action == Action.STOP
 
 

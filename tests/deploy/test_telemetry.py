@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+
 from echodrive.deploy.telemetry import (
     TelemetryFormatError,
     TelemetryWriter,
@@ -15,7 +16,6 @@ from echodrive.deploy.telemetry import (
     write_json_atomic,
 )
 from echodrive.firmware_bridge.messages import NO_ECHO_MM
-
 from echodrive.layout import NO_ECHO_M, Action
 
 
