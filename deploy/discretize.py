@@ -29,9 +29,13 @@ def validate_edges(edges) -> np.ndarray:
     """Return edges as float32, or raise ConfigError naming what is wrong."""
     arr = np.asarray(edges, dtype=np.float64)
     if arr.ndim != 1 or arr.size == 0:
-        raise ConfigError(f"bin_edges must be a non-empty 1-D list of metres, got shape {arr.shape}")
+        raise ConfigError(
+            f"bin_edges must be a non-empty 1-D list of metres, got shape {arr.shape}"
+        )
     if not np.all(np.isfinite(arr)) or np.any(np.diff(arr) <= 0) or arr[0] <= 0:
-        raise ConfigError(f"bin_edges must be positive, finite and strictly ascending, got {arr.tolist()}")
+        raise ConfigError(
+            f"bin_edges must be positive, finite and strictly ascending, got {arr.tolist()}"
+        )
     return arr.astype(np.float32)
 
 

@@ -20,6 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _single_steps_per_s(scenario: str, steps: int) -> float:
     import numpy as np
+
     from echodrive.sim import UrbanEnv
 
     env = UrbanEnv(scenario)
@@ -36,6 +37,7 @@ def _single_steps_per_s(scenario: str, steps: int) -> float:
 
 def _batched_steps_per_s(scenario: str, n: int, steps: int) -> float:
     import numpy as np
+
     from echodrive.sim import UrbanVectorEnv
 
     env = UrbanVectorEnv(n, scenario, autoreset_mode="same_step")
@@ -49,11 +51,10 @@ def _batched_steps_per_s(scenario: str, n: int, steps: int) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
+    from echodrive.errors import ConfigError
     from echodrive.sim import get_scenario
     from echodrive.sim.baselines import POLICIES
     from echodrive.sim.rollout import run_episodes
-
-    from echodrive.errors import ConfigError
 
     if args.num_envs < 1 or args.episodes < 1 or args.repeats < 1:
         raise ConfigError("--num-envs, --episodes and --repeats must be >= 1")

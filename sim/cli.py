@@ -40,6 +40,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _screenshot(args: argparse.Namespace) -> int:
     import numpy as np
+
     from echodrive.sim import UrbanEnv
     from echodrive.sim.baselines import POLICIES
 
@@ -66,9 +67,9 @@ def _screenshot(args: argparse.Namespace) -> int:
 
 def _interactive(args: argparse.Namespace) -> int:
     import pygame
-    from echodrive.sim import UrbanEnv
 
     from echodrive.layout import Action
+    from echodrive.sim import UrbanEnv
 
     env = UrbanEnv(args.scenario, render_mode="human")
     env.reset(seed=args.seed)

@@ -19,6 +19,12 @@ from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space
+
+from echodrive.errors import InvalidActionError
+from echodrive.layout import NO_ECHO_M, NUM_SENSORS, RANGE_MIN_M, Action
 from echodrive.sim.physics import (
     AUTORESET_DISABLED,
     AUTORESET_NEXT_STEP,
@@ -27,12 +33,6 @@ from echodrive.sim.physics import (
     seed_to_state,
 )
 from echodrive.sim.scenario import ScenarioConfig, get_scenario
-from gymnasium import spaces
-from gymnasium.vector import AutoresetMode
-from gymnasium.vector.utils import batch_space
-
-from echodrive.errors import InvalidActionError
-from echodrive.layout import NO_ECHO_M, NUM_SENSORS, RANGE_MIN_M, Action
 
 COLLISION_NAMES: tuple[str | None, ...] = (None, "obstacle", "border")
 _AUTORESET_NAMES = {"next_step": AutoresetMode.NEXT_STEP, "same_step": AutoresetMode.SAME_STEP}

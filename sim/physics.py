@@ -16,19 +16,25 @@ import os
 
 import numba
 import numpy as np
+from numba import prange
+
+from echodrive.layout import RANGE_MAX_M, sensor_angles_rad
 from echodrive.sim.geometry import INF, point_segment_distance, ray_circle, ray_segment
 from echodrive.sim.scenario import ScenarioConfig
 from echodrive.sim.sensors import quantize, ray_offsets_rad
 from echodrive.sim.world import GRID_CELL_M, WorldGeometry, build_world
-from numba import prange
-
-from echodrive.layout import RANGE_MAX_M, sensor_angles_rad
 
 # OpenMP's spinning barriers collapse when the two cores are shared (training
 # threads, an emulator process): 8x slower measured here. The workqueue layer
 # degrades gracefully. Respect a user's explicit choice.
 if "NUMBA_THREADING_LAYER" not in os.environ:
     numba.config.THREADING_LAYER = "workqueue"
+
+# Every kernel is compiled with ``_nrt=False``: they allocate nothing, and
+# without the runtime numba stops reference-counting each array passed down
+# the call chain (two atomic operations per array per call). That alone cost
+# about 1 us of a 2 us env-step, measured here; a kernel that ever needs to
+# allocate fails to compile loudly ("NRT required but not enabled").
 
 COLLISION_NONE, COLLISION_OBSTACLE, COLLISION_BORDER = 0, 1, 2
 AUTORESET_NEXT_STEP, AUTORESET_SAME_STEP, AUTORESET_DISABLED = 0, 1, 2
@@ -53,7 +59,7 @@ def seed_to_state(seed: int) -> np.uint64:
     return np.uint64(z ^ (z >> 31))
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(_nrt=False, cache=True, inline="always")
 def _next_u64(rng, i):
     s = rng[i] + _GOLDEN
     rng[i] = s
@@ -62,12 +68,12 @@ def _next_u64(rng, i):
     return z ^ (z >> _S31)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(_nrt=False, cache=True, inline="always")
 def _uniform(rng, i):
     return np.float64(_next_u64(rng, i) >> _S11) * (1.0 / 9007199254740992.0)
 
 
-@numba.njit(cache=True)
+@numba.njit(_nrt=False, cache=True, inline="always")
 def _route_pose(rpts, rcum, rstart, route, s, idx):
     """Position and segment index at arc length s on a route, searching from idx."""
     base = rstart[route]
@@ -84,13 +90,13 @@ def _route_pose(rpts, rcum, rstart, route, s, idx):
     return x, y, idx
 
 
-@numba.njit(cache=True)
+@numba.njit(_nrt=False, cache=True)
 def _route_heading(rpts, rstart, route, idx):
     k = rstart[route] + idx
     return math.atan2(rpts[k + 1, 1] - rpts[k, 1], rpts[k + 1, 0] - rpts[k, 0])
 
 
-@numba.njit(cache=True)
+@numba.njit(_nrt=False, cache=True)
 def _random_route_point(rng, i, rlen):
     """A route and an arc length on it, uniform over the total lane length."""
     u = _uniform(rng, i) * rlen.sum()
@@ -101,7 +107,7 @@ def _random_route_point(rng, i, rlen):
     return 0, 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(_nrt=False, cache=True)
 def _reset_env(i, reseed, P, rpts, rcum, rstart, rlen, ego, steps, dist, red_route, red_idx,
                red_s, red_v, red_xy, org, rng):  # fmt: skip
     """Start a new episode in environment i: ego on a lane, traffic clear of it."""
@@ -135,14 +141,14 @@ def _reset_env(i, reseed, P, rpts, rcum, rstart, rlen, ego, steps, dist, red_rou
         org[i, j, 3] = P[P_ORG_VMIN] + (P[P_ORG_VMAX] - P[P_ORG_VMIN]) * _uniform(rng, i)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(_nrt=False, cache=True, inline="always")
 def _cell(x, y, gorigin, gshape, cell):
     cx = min(max(int((x - gorigin[0]) / cell), 0), gshape[0] - 1)
     cy = min(max(int((y - gorigin[1]) / cell), 0), gshape[1] - 1)
     return cy * gshape[0] + cx
 
 
-@numba.njit(cache=True)
+@numba.njit(_nrt=False, cache=True, inline="always")
 def _cull(i, P, segs, gorigin, gshape, cstart, citems, ego, cand):
     """List in cand[i] the border segments within sensing reach of car i.
 
@@ -162,7 +168,7 @@ def _cull(i, P, segs, gorigin, gshape, cstart, citems, ego, cand):
     return nc, dmin
 
 
-@numba.njit(cache=True)
+@numba.njit(_nrt=False, cache=True, inline="always")
 def _collision(i, P, circles, ego, red_xy, org, border_dist):
     """COLLISION_OBSTACLE if the ego disc touches any obstacle, else BORDER or NONE."""
     x, y, er = ego[i, 0], ego[i, 1], P[P_EGO_R]
@@ -183,7 +189,7 @@ def _collision(i, P, circles, ego, red_xy, org, border_dist):
     return COLLISION_NONE
 
 
-@numba.njit(cache=True)
+@numba.njit(_nrt=False, cache=True, inline="always")
 def _sense(i, P, angles, offsets, segs, circles, ego, red_xy, org, rng, cand, nc, near, out):
     """Write the seven quantised HC-SR04 readings of environment i into out[i].
 
@@ -211,24 +217,50 @@ def _sense(i, P, angles, offsets, segs, circles, ego, red_xy, org, rng, cand, nc
             near[i, m, 0], near[i, m, 1], near[i, m, 2] = org[i, j, 0], org[i, j, 1], P[P_ORG_R]
             m += 1
     ch, sh = math.cos(h), math.sin(h)
+    nq = offsets.shape[0]
     for k in range(angles.shape[0]):
         ux = ch * angles[k, 0] - sh * angles[k, 1]  # sensor axis, rotated into the world
         uy = sh * angles[k, 0] + ch * angles[k, 1]
         sx, sy = x + er * ux, y + er * uy
+        # The beam's outer rays bound a wedge; whatever lies wholly outside one of its
+        # three half-planes (left of the left ray, right of the right ray, behind the
+        # sensor) cannot be hit by any ray, so it is skipped before the ray tests.
+        lx = ux * offsets[nq - 1, 0] - uy * offsets[nq - 1, 1]
+        ly = uy * offsets[nq - 1, 0] + ux * offsets[nq - 1, 1]
+        rx = ux * offsets[0, 0] - uy * offsets[0, 1]
+        ry = uy * offsets[0, 0] + ux * offsets[0, 1]
         best = INF
-        for q in range(offsets.shape[0]):
-            dx = ux * offsets[q, 0] - uy * offsets[q, 1]
-            dy = uy * offsets[q, 0] + ux * offsets[q, 1]
-            for n in range(nc):
-                sg = cand[i, n]
+        for n in range(nc):
+            sg = cand[i, n]
+            ax, ay = segs[sg, 0] - sx, segs[sg, 1] - sy
+            bx, by = segs[sg, 2] - sx, segs[sg, 3] - sy
+            if lx * ay - ly * ax > 0.0 and lx * by - ly * bx > 0.0:
+                continue
+            if rx * ay - ry * ax < 0.0 and rx * by - ry * bx < 0.0:
+                continue
+            if ux * ax + uy * ay < 0.0 and ux * bx + uy * by < 0.0:
+                continue
+            for q in range(nq):
+                dx = ux * offsets[q, 0] - uy * offsets[q, 1]
+                dy = uy * offsets[q, 0] + ux * offsets[q, 1]
                 t = ray_segment(sx, sy, dx, dy, segs[sg, 0], segs[sg, 1], segs[sg, 2], segs[sg, 3])
                 best = min(best, t)
-            for n in range(circles.shape[0]):
-                t = ray_circle(sx, sy, dx, dy, circles[n, 0], circles[n, 1], circles[n, 2])
-                best = min(best, t)
-            for n in range(m):
-                t = ray_circle(sx, sy, dx, dy, near[i, n, 0], near[i, n, 1], near[i, n, 2])
-                best = min(best, t)
+        for n in range(circles.shape[0] + m):
+            if n < circles.shape[0]:
+                cx, cy, cr = circles[n, 0], circles[n, 1], circles[n, 2]
+            else:
+                cx, cy, cr = (
+                    near[i, n - circles.shape[0], 0],
+                    near[i, n - circles.shape[0], 1],
+                    near[i, n - circles.shape[0], 2],
+                )
+            px, py = cx - sx, cy - sy
+            if lx * py - ly * px > cr or rx * py - ry * px < -cr or ux * px + uy * py < -cr:
+                continue
+            for q in range(nq):
+                dx = ux * offsets[q, 0] - uy * offsets[q, 1]
+                dy = uy * offsets[q, 0] + ux * offsets[q, 1]
+                best = min(best, ray_circle(sx, sy, dx, dy, cx, cy, cr))
         if P[P_NOISE] > 0.0 and best < INF:
             u1 = max(_uniform(rng, i), 1e-300)
             u2 = _uniform(rng, i)
@@ -236,7 +268,7 @@ def _sense(i, P, angles, offsets, segs, circles, ego, red_xy, org, rng, cand, nc
         out[i, k] = quantize(best, P[P_SOUND])
 
 
-@numba.njit(cache=True)
+@numba.njit(_nrt=False, cache=True, inline="always")
 def _observe(i, P, angles, offsets, geo, st, obs):
     """Collision code of car i now, and its readings written to obs[i]."""
     segs, circles, gorigin, gshape, cstart, citems = geo[0], geo[1], geo[2], geo[3], geo[4], geo[5]
@@ -247,7 +279,7 @@ def _observe(i, P, angles, offsets, geo, st, obs):
     return code
 
 
-@numba.njit(cache=True)
+@numba.njit(_nrt=False, cache=True, inline="always")
 def _move_traffic(
     i, P, rpts, rcum, rstart, rlen, red_route, red_idx, red_s, red_v, red_xy, org, rng
 ):
@@ -276,7 +308,7 @@ def _move_traffic(
         org[i, j, 0], org[i, j, 1] = ox, oy
 
 
-@numba.njit(cache=True)
+@numba.njit(_nrt=False, cache=True)
 def _reset_and_sense(i, reseed, P, angles, offsets, geo, st, obs):
     rpts, rcum, rstart, rlen = geo[6], geo[7], geo[8], geo[9]
     ego, steps, dist, red_route, red_idx, red_s, red_v, red_xy, org, rng = st[:10]
@@ -285,7 +317,7 @@ def _reset_and_sense(i, reseed, P, angles, offsets, geo, st, obs):
     _observe(i, P, angles, offsets, geo, st, obs)
 
 
-@numba.njit(cache=True)
+@numba.njit(_nrt=False, cache=True, inline="always")
 def _advance(i, v, w, P, angles, offsets, geo, st, obs):
     """One control period of environment i; returns its collision code."""
     rpts, rcum, rstart, rlen = geo[6], geo[7], geo[8], geo[9]
@@ -303,7 +335,7 @@ def _advance(i, v, w, P, angles, offsets, geo, st, obs):
     return _observe(i, P, angles, offsets, geo, st, obs)
 
 
-@numba.njit(cache=True)
+@numba.njit(_nrt=False, cache=True, inline="always")
 def _step_env(i, mode, twist, P, angles, offsets, geo, st, needs_reset, obs, rew, term, trunc,
               code, final_obs, ep_dist, ep_steps):  # fmt: skip
     steps, dist = st[1], st[2]
@@ -323,11 +355,12 @@ def _step_env(i, mode, twist, P, angles, offsets, geo, st, needs_reset, obs, rew
         if mode == AUTORESET_NEXT_STEP:
             needs_reset[i] = True
         elif mode == AUTORESET_SAME_STEP:
-            final_obs[i, :] = obs[i, :]
+            for k in range(obs.shape[1]):
+                final_obs[i, k] = obs[i, k]
             _reset_and_sense(i, True, P, angles, offsets, geo, st, obs)
 
 
-@numba.njit(cache=True)
+@numba.njit(_nrt=False, cache=True)
 def _step_serial(mode, twist, P, angles, offsets, geo, st, needs_reset, obs, rew, term, trunc,
                  code, final_obs, ep_dist, ep_steps):  # fmt: skip
     for i in range(twist.shape[0]):
@@ -335,7 +368,7 @@ def _step_serial(mode, twist, P, angles, offsets, geo, st, needs_reset, obs, rew
                   code, final_obs, ep_dist, ep_steps)  # fmt: skip
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(_nrt=False, cache=True, parallel=True)
 def _step_parallel(mode, twist, P, angles, offsets, geo, st, needs_reset, obs, rew, term, trunc,
                    code, final_obs, ep_dist, ep_steps):  # fmt: skip
     for i in prange(twist.shape[0]):
@@ -343,7 +376,7 @@ def _step_parallel(mode, twist, P, angles, offsets, geo, st, needs_reset, obs, r
                   code, final_obs, ep_dist, ep_steps)  # fmt: skip
 
 
-@numba.njit(cache=True)
+@numba.njit(_nrt=False, cache=True)
 def _reset_many(index, reseed, P, angles, offsets, geo, st, obs):
     for n in range(index.shape[0]):
         _reset_and_sense(index[n], reseed, P, angles, offsets, geo, st, obs)

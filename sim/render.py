@@ -10,11 +10,11 @@ import math
 import os
 
 import numpy as np
-from echodrive.sim.scenario import ScenarioConfig
-from echodrive.sim.world import WorldGeometry, block_polygons, lane_routes
 
 from echodrive.errors import ConfigError
 from echodrive.layout import NO_ECHO_M, sensor_angles_rad
+from echodrive.sim.scenario import ScenarioConfig
+from echodrive.sim.world import WorldGeometry, block_polygons, lane_routes
 
 try:
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")

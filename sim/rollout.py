@@ -10,6 +10,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
 from echodrive.sim.env import UrbanVectorEnv
 from echodrive.sim.scenario import ScenarioConfig
 

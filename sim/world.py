@@ -19,11 +19,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from echodrive.sim.scenario import ScenarioConfig
 
 from echodrive.layout import RANGE_MAX_M
+from echodrive.sim.scenario import ScenarioConfig
 
-GRID_CELL_M = 4.0  # [m] side of one culling cell
+GRID_CELL_M = 2.0  # [m] side of one culling cell
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from echodrive.sim.physics import (
     AUTORESET_DISABLED,
     COLLISION_BORDER,

@@ -1,14 +1,14 @@
 """The Gymnasium contract, rewards, termination, determinism and bad input."""
 
-import echodrive.sim  # noqa: F401  (registers echodrive/Urban-v0)
 import gymnasium as gym
 import numpy as np
 import pytest
-from echodrive.sim import ACTION_TWIST, EGO_SPEED_MPS, UrbanEnv, get_scenario
 from gymnasium.utils.env_checker import check_env
 
+import echodrive.sim  # noqa: F401  (registers echodrive/Urban-v0)
 from echodrive.errors import ConfigError, InvalidActionError
 from echodrive.layout import Action
+from echodrive.sim import ACTION_TWIST, EGO_SPEED_MPS, UrbanEnv, get_scenario
 
 
 def test_check_env_passes():

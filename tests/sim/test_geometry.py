@@ -5,9 +5,10 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
-from echodrive.sim.geometry import point_segment_distance, ray_circle, ray_segment
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
+from echodrive.sim.geometry import point_segment_distance, ray_circle, ray_segment
 
 
 def _march(hit, ox, oy, dx, dy, t_max=20.0, step=1e-3):

@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
-from echodrive.sim import UrbanEnv, get_scenario
-from echodrive.sim.sensors import quantize
 
 from echodrive.layout import NO_ECHO_M, RANGE_MAX_M, RANGE_MIN_M
+from echodrive.sim import UrbanEnv, get_scenario
+from echodrive.sim.sensors import quantize
 
 C = 343.0  # [m/s]
 

@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pygame
+
 from echodrive.sim.render import BORDER, EGO, ROAD
 
 

@@ -1,12 +1,12 @@
 """The native vector env: registration, autoreset, and equality with single envs."""
 
-import echodrive.sim  # noqa: F401
 import gymnasium as gym
 import numpy as np
 import pytest
-from echodrive.sim import UrbanEnv, UrbanVectorEnv
 
+import echodrive.sim  # noqa: F401
 from echodrive.errors import InvalidActionError
+from echodrive.sim import UrbanEnv, UrbanVectorEnv
 
 
 def test_make_vec_uses_the_native_vector_env():
