@@ -28,6 +28,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from echodrive.errors import ConfigError
 from echodrive.firmware_bridge.device_transport import (
     DeviceTransport,
     SerialTransport,
@@ -36,6 +38,7 @@ from echodrive.firmware_bridge.device_transport import (
 )
 from echodrive.firmware_bridge.faults import FaultInjector, FaultSpec
 from echodrive.firmware_bridge.messages import (
+    MIN_RANGE_MM,
     NO_ECHO_MM,
     DeviceStatus,
     FaultFlags,
@@ -45,10 +48,8 @@ from echodrive.firmware_bridge.messages import (
     SensorStatus,
     WatchdogState,
 )
+from echodrive.layout import DEFAULT_DUTY_PERMILLE, NO_ECHO_M, NUM_SENSORS, RANGE_MIN_M, Action
 from echodrive.sim import CONTROL_PERIOD_S, UrbanEnv
-
-from echodrive.errors import ConfigError
-from echodrive.layout import DEFAULT_DUTY_PERMILLE, NO_ECHO_M, NUM_SENSORS, Action
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +67,7 @@ FIRING_GROUPS: tuple[tuple[int, ...], ...] = ((0, 3, 6), (1, 4), (2, 5))
 SLOT_S = CONTROL_PERIOD_S / len(FIRING_GROUPS)  # [s] 33.3 ms between firing slots
 MIN_CROSSTALK_GAP_S = 0.029  # [s] HC-SR04: neighbours' pings at least this far apart
 _U16, _U32 = 0xFFFF, 0xFFFF_FFFF
+_MIN_READING_M = float(np.float32(RANGE_MIN_M))  # [m] the sim's float32 2 cm
 
 
 class LinkKind(enum.Enum):
@@ -170,23 +172,35 @@ class DriveModel:
         return self.wheel_speed_max_mps * self.diff_ref_permille / 1000.0 / self.omega_ref_radps
 
 
-def sweep_from_obs(obs: np.ndarray) -> tuple[list[int], list[int]]:
-    """Simulator readings [m] -> (ranges [mm], status) as the firmware reports them.
+def sweep_from_obs(obs: np.ndarray) -> tuple[list[int], list[int], int]:
+    """Simulator readings [m] -> (ranges [mm], status, readings clamped) as firmware reports them.
 
     The sim quantises to whole centimetres, so ``mm = 10 * cm`` exactly and
     the host's ``float32(mm / 1000)`` gives back the very same float32.
-    4.0 m means no echo: NO_ECHO_MM with the NO_ECHO bit.
+    4.0 m means no echo: NO_ECHO_MM with the NO_ECHO bit. A reading the
+    HC-SR04 cannot produce (inside the 2 cm blind zone, or NaN) is clamped as
+    firmware would (blind zone -> 20 mm; NaN -> no echo with TIMEOUT) and
+    counted, since it means the world model misbehaved.
     """
     ranges: list[int] = []
     status: list[int] = []
+    clamped = 0
     for x in obs.tolist():
         if x >= NO_ECHO_M:
             ranges.append(NO_ECHO_MM)
             status.append(int(SensorStatus.NO_ECHO))
-        else:
+        elif x >= _MIN_READING_M:
             ranges.append(round(x * 100.0) * 10)
             status.append(int(SensorStatus.OK))
-    return ranges, status
+        elif x == x:  # below the blind zone
+            clamped += 1
+            ranges.append(MIN_RANGE_MM)
+            status.append(int(SensorStatus.OK))
+        else:  # NaN
+            clamped += 1
+            ranges.append(NO_ECHO_MM)
+            status.append(int(SensorStatus.NO_ECHO | SensorStatus.TIMEOUT))
+    return ranges, status, clamped
 
 
 def outcome_of(collision: str | None) -> str:
@@ -286,7 +300,7 @@ class DeviceEmulator:
             ("sensor_frames_sent", "status_frames_sent", "commands_received", "commands_applied",
              "stale_commands", "heartbeats_received", "unexpected_messages", "lost_exchanges",
              "exchanges_without_host",
-             "world_steps", "rx_discarded_after_stall", "sweep_overruns"),
+             "world_steps", "rx_discarded_after_stall", "sweep_overruns", "readings_clamped"),
             0,
         )  # fmt: skip
         self._flags = FaultFlags.NONE
@@ -418,7 +432,11 @@ class DeviceEmulator:
             # is exactly what the counters say.
             self.transport.messages_dropped_no_host += 1
             return None
-        ranges, status = sweep_from_obs(self._obs)
+        ranges, status, clamped = sweep_from_obs(self._obs)
+        if clamped:
+            if not self._counts["readings_clamped"]:
+                log.warning("world reading outside the HC-SR04 model: %s (clamped)", self._obs)
+            self._counts["readings_clamped"] += clamped
         if self.injector.spec.sensors_faulty:
             sent = self._counts["sensor_frames_sent"]
             self.injector.corrupt_readings(ranges, status, self._elapsed(), sent)

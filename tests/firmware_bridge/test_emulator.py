@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import serial
+
 from echodrive.firmware_bridge.emulator import (
     FIRING_GROUPS,
     MIN_CROSSTALK_GAP_S,
@@ -41,10 +42,9 @@ from echodrive.firmware_bridge.messages import (
     WatchdogState,
 )
 from echodrive.firmware_bridge.protocol import FrameDecoder, encode
+from echodrive.layout import DEFAULT_DUTY_PERMILLE, NO_ECHO_M, Action
 from echodrive.sim import ACTION_TWIST, CONTROL_PERIOD_S, UrbanEnv
 from echodrive.sim.baselines import POLICIES
-
-from echodrive.layout import DEFAULT_DUTY_PERMILLE, NO_ECHO_M, Action
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -186,11 +186,21 @@ def test_every_sim_reading_survives_the_wire_bit_for_bit():
     obs = np.concatenate([(cms / 100.0).astype(np.float32), [np.float32(NO_ECHO_M)]])
     for chunk in np.array_split(obs, len(obs) // 7 + 1):
         chunk = np.resize(chunk, 7).astype(np.float32)
-        ranges, status = sweep_from_obs(chunk)
+        ranges, status, clamped = sweep_from_obs(chunk)
+        assert clamped == 0
         frame = SensorFrame(tuple(ranges), tuple(status), 0)
         assert to_metres(frame).tobytes() == chunk.tobytes()
         for r, s, x in zip(ranges, status, chunk, strict=True):
             assert (r == NO_ECHO_MM) == (x == NO_ECHO_M) == bool(s)
+
+
+def test_impossible_readings_are_clamped_as_firmware_would_and_counted():
+    obs = np.array([0.0, -1.0, np.nan, 0.019, 0.02, 3.999, 4.0], dtype=np.float32)
+    ranges, status, clamped = sweep_from_obs(obs)
+    assert clamped == 4
+    assert ranges == [20, 20, NO_ECHO_MM, 20, 20, 4000, NO_ECHO_MM]
+    SensorFrame(tuple(ranges), tuple(status), 0)  # encodable
+    encode(SensorFrame(tuple(ranges), tuple(status), 0))
 
 
 def test_firing_schedule_keeps_neighbours_29ms_apart():
@@ -480,6 +490,7 @@ def test_disconnect_removes_the_port_and_recreates_it_at_the_same_path():
 
 def test_can_virtual_lockstep_matches_simulation_and_detects_flips():
     import can
+
     from echodrive.firmware_bridge.can_codec import CanDecoder, CanEncoder, Node
 
     truth = forward_rollout(0, 1000)
@@ -587,6 +598,7 @@ def test_cli_exits_0_by_itself_after_its_episodes(tmp_path):
 
 def test_cli_slcan_serves_a_python_can_host(tmp_path):
     import can
+
     from echodrive.firmware_bridge.can_codec import CanDecoder, CanEncoder, Node
 
     summary_path = tmp_path / "s.json"
