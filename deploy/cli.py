@@ -69,6 +69,7 @@ def register(subparsers) -> None:
     run.set_defaults(func=run_command)
 
     telemetry = subparsers.add_parser("telemetry", help="read telemetry written by echodrive run")
+    telemetry.set_defaults(func=lambda _args: _print_help(telemetry))
     sub = telemetry.add_subparsers(dest="telemetry_command", metavar="SUBCOMMAND")
     summarize = sub.add_parser("summarize", help="print a telemetry file's figures, --plot them")
     summarize.add_argument("file", help="telemetry .jsonl file")
@@ -76,6 +77,11 @@ def register(subparsers) -> None:
     summarize.add_argument("--run", type=int, help="only run N (1-based; -1 = last) of the file")
     summarize.add_argument("--json", action="store_true", help="print JSON instead of text")
     summarize.set_defaults(func=summarize_command)
+
+
+def _print_help(parser: argparse.ArgumentParser) -> int:
+    parser.print_help()
+    return 2
 
 
 def run_command(args: argparse.Namespace) -> int:
