@@ -345,7 +345,7 @@ class ControlLoop:
     def _watchdog(self, now_s: float) -> None:
         """Trip after ``watchdog_timeout_s`` without a valid frame; re-send STOP while tripped."""
         if self._last_valid_s is None:
-            return  # never driven: nothing to stop yet (STOP was sent on open)
+            return  # never driven: the motors have not been commanded yet
         if self._trip is None:
             silent_s = now_s - self._last_valid_s
             if silent_s < self._timing.watchdog_timeout_s:
