@@ -71,8 +71,8 @@ FAILED_REPORT_FILE = "export_report.failed.json"  # written instead when parity 
 REPORT_FORMAT = "echodrive-export-report"
 FORMATS: tuple[str, ...] = ("onnx", "npz", "header")
 FORMAT_FILES = {"onnx": ONNX_FILE, "npz": NPZ_FILE, "header": HEADER_FILE}
-OPSET = 18  # <= 20, and onnxruntime 1.22 runs every op of this graph at it
-IR_VERSION = 10  # onnxruntime 1.22 loads IR <= 11
+OPSET = 18  # <= 20 (issue 4); Gemm and Relu at opset 18 run in any onnxruntime >= 1.14
+IR_VERSION = 10  # ONNX 1.16+; onnxruntime loads IR 10 since 1.20, so 1.22 does
 MAX_ABS_DQ = 1e-5  # issue 4: max |Q_onnx - Q_torch|, here per unit of max |Q| (onnx_parity)
 PARITY_STATES = 100_000  # issue 4: at least this many states per parity check
 SINGLE_SAMPLE_STATES = 2_000  # states also run one by one through Policy.act()
