@@ -197,8 +197,8 @@ def summarize_command(args: argparse.Namespace) -> int:
     else:
         for r, s in zip(runs, summaries, strict=True):
             print(_summary_text(tel.path, r.header, s))
-        if tel.torn_last_line:
-            print("note: the last line was incomplete (power cut or crash) and was skipped")
+        if tel.torn_lines:
+            print(f"note: {tel.torn_lines} incomplete record(s) (power cut or crash) skipped")
     if args.plot:
         plot_telemetry(runs[-1], args.plot)
         print(f"plot written to {args.plot}")

@@ -7,7 +7,11 @@ trip, resume, lost link, reconnect or invalid frame. Lines reach the kernel
 as they are written (line buffering) and are fsynced every
 ``fsync_period_s`` from a background thread, so the loop never waits on the
 SD card. After a power cut everything up to the last fsync is on disk and a
-torn last line is skipped by the reader. The format is in docs/runtime.md.
+torn last line is skipped by the reader (also one before a later run's
+header: the writer starts each run on a fresh line). A writer only appends to
+a file that is empty or already starts with a telemetry header, so a wrong
+``--telemetry`` path cannot damage another file. The format is in
+docs/runtime.md.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from echodrive.layout import ACTION_NAMES, NO_ECHO_M, NUM_SENSORS
 
 FORMAT_NAME = "echodrive-telemetry"
 FORMAT_VERSION = 1
+HEADER_PREFIX = b'{"type":"header"'  # how every header line starts (compact JSON)
 SEQ_MODULO = 256  # sensor frame sequence numbers are 8-bit
 #: Events after which the gap to the next frame is an outage, not lost frames.
 OUTAGE_EVENTS = frozenset({"watchdog_trip", "link_lost"})
@@ -73,6 +78,31 @@ def _num(x: float) -> str:
     return f"{x:.7g}" if math.isfinite(x) else "null"
 
 
+def _is_header(line: str | bytes) -> bool:
+    try:
+        record = json.loads(line)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return False
+    return isinstance(record, dict) and record.get("type") == "header"
+
+
+def _check_appendable(path: Path) -> bool:
+    """Refuse to append to a file that is not telemetry; True if its last line is torn."""
+    if not path.exists() or path.stat().st_size == 0:
+        return False
+    with path.open("rb") as fh:
+        first = fh.readline(1 << 16)
+        fh.seek(-1, os.SEEK_END)
+        torn = fh.read(1) != b"\n"
+    # A header torn by a power cut right at start-up still marks the file as ours.
+    if not (_is_header(first) or first.startswith(HEADER_PREFIX)):
+        raise TelemetryFormatError(
+            f"{path}: exists and is not an echodrive telemetry file; refusing to append "
+            "to it (give --telemetry a new or telemetry file)"
+        )
+    return torn
+
+
 class TelemetryWriter:
     """Appends telemetry records to ``path``; one writer per run.
 
@@ -88,11 +118,14 @@ class TelemetryWriter:
         self.path = Path(path)
         self.t0_monotonic_s = time.monotonic()
         try:
+            torn = _check_appendable(self.path)
             self._fh = open(self.path, "a", buffering=1, encoding="utf-8")  # noqa: SIM115
         except OSError as exc:
             raise TelemetryFormatError(
                 f"{self.path}: cannot open telemetry file for appending: {exc.strerror}"
             ) from None
+        if torn:
+            self._fh.write("\n")  # the torn record keeps its own line; ours starts clean
         self._fsync_every_record = fsync_period_s <= 0.0
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -190,19 +223,22 @@ class TelemetryRun:
 
 @dataclass(frozen=True)
 class TelemetryLog:
-    """A whole telemetry file: its runs, and whether its last line was torn."""
+    """A whole telemetry file: its runs, and how many torn records were skipped."""
 
     path: Path
     runs: tuple[TelemetryRun, ...]
-    torn_last_line: bool
+    torn_lines: int  # records cut by a power cut or crash: the file's last, or a run's last
 
 
 def read_telemetry(path: str | Path) -> TelemetryLog:
-    """Read a telemetry file, skipping a torn last line (a power cut mid-write).
+    """Read a telemetry file, skipping torn records (a power cut mid-write).
+
+    A record is torn if it does not parse and is the file's last line or the
+    line before a run header. Anything else that does not parse is corruption.
 
     Raises:
         TelemetryFormatError: missing file, a foreign header or version, or a
-            corrupt line anywhere but the end (the message names the line).
+            corrupt line (the message names the line).
     """
     path = Path(path)
     try:
@@ -210,17 +246,18 @@ def read_telemetry(path: str | Path) -> TelemetryLog:
     except OSError as exc:
         raise TelemetryFormatError(f"{path}: cannot read telemetry: {exc.strerror}") from None
     lines = text.split("\n")
-    torn = lines[-1] != ""  # a complete file ends with a newline
-    if not torn:
+    if lines[-1] == "":  # a complete file ends with a newline
         lines.pop()
     runs: list[tuple[dict, list[dict], list[dict]]] = []
+    torn = 0
     for number, line in enumerate(lines, start=1):
         try:
             record = json.loads(line)
             kind = record["type"]
         except (json.JSONDecodeError, KeyError, TypeError):
-            if number == len(lines) and torn:
-                break
+            if number == len(lines) or _is_header(lines[number]):
+                torn += 1
+                continue
             raise TelemetryFormatError(f"{path}:{number}: not a telemetry record") from None
         if kind == "header":
             if record.get("format") != FORMAT_NAME or record.get("version") != FORMAT_VERSION:
@@ -243,7 +280,7 @@ def read_telemetry(path: str | Path) -> TelemetryLog:
         built = tuple(_run_arrays(h, c, e) for h, c, e in runs)
     except (KeyError, TypeError, ValueError) as exc:
         raise TelemetryFormatError(f"{path}: cycle record with a bad field: {exc}") from None
-    return TelemetryLog(path=path, runs=built, torn_last_line=torn)
+    return TelemetryLog(path=path, runs=built, torn_lines=torn)
 
 
 def _run_arrays(header: dict, cycles: list[dict], events: list[dict]) -> TelemetryRun:

@@ -38,7 +38,7 @@ def test_cycles_round_trip_with_no_echo_as_the_sim_reading(tmp_path):
     path = tmp_path / "t.jsonl"
     _write_run(path)
     log = read_telemetry(path)
-    assert not log.torn_last_line
+    assert log.torn_lines == 0
     (run,) = log.runs
     assert run.header["model"] == "m.onnx"
     assert len(run.t_s) == 50
@@ -63,9 +63,30 @@ def test_each_line_is_on_disk_before_close_and_a_torn_last_line_is_skipped(tmp_p
     with open(path, "a") as fh:  # a power cut in the middle of a record
         fh.write('{"type":"cycle","t_s":0.01,"device_ti')
     log = read_telemetry(path)
-    assert log.torn_last_line
+    assert log.torn_lines == 1
     assert len(log.runs[0].t_s) == 1
     assert math.isnan(log.runs[0].q_values[0, 0])
+    # The next run (after the reboot) starts on a fresh line; both runs read back.
+    _write_run(path, 3)
+    log = read_telemetry(path)
+    assert log.torn_lines == 1
+    assert [len(r.t_s) for r in log.runs] == [1, 3]
+
+
+def test_a_header_torn_at_start_up_does_not_block_the_next_run(tmp_path):
+    path = tmp_path / "t.jsonl"
+    path.write_text('{"type":"header","format":"echodr')
+    _write_run(path, 2)
+    log = read_telemetry(path)
+    assert log.torn_lines == 1 and len(log.runs[0].t_s) == 2
+
+
+def test_writer_refuses_to_append_to_a_file_that_is_not_telemetry(tmp_path):
+    path = tmp_path / "policy.onnx"
+    path.write_bytes(b"\x08\x07model bytes")
+    with pytest.raises(TelemetryFormatError, match="refusing to append"):
+        TelemetryWriter(path, {"model": "m"})
+    assert path.read_bytes() == b"\x08\x07model bytes"
 
 
 def test_appending_a_second_run_keeps_the_first(tmp_path):
