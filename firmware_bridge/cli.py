@@ -79,10 +79,9 @@ def write_json_atomic(path: str | os.PathLike, data: dict) -> None:
 
 
 def _config_from_args(args: argparse.Namespace):
+    from echodrive.errors import ConfigError
     from echodrive.firmware_bridge.emulator import EmulatorConfig, LinkKind, Mode
     from echodrive.firmware_bridge.faults import parse_fault_spec
-
-    from echodrive.errors import ConfigError
 
     if args.summary is not None and not Path(args.summary).resolve().parent.is_dir():
         raise ConfigError(f"--summary {args.summary}: folder does not exist")
@@ -111,9 +110,8 @@ def run_emulate(args: argparse.Namespace) -> int:
     # pygame greets on stdout when imported; the first stdout line is the port.
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
     config = _config_from_args(args)
-    from echodrive.firmware_bridge.emulator import DeviceEmulator
-
     from echodrive.errors import ConfigError
+    from echodrive.firmware_bridge.emulator import DeviceEmulator
 
     if config.render:
         try:

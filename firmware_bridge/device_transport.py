@@ -28,11 +28,10 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+from echodrive.errors import ConfigError, LinkError
 from echodrive.firmware_bridge.faults import FaultInjector
 from echodrive.firmware_bridge.messages import Message
 from echodrive.firmware_bridge.protocol import UART_BITS_PER_BYTE, FrameDecoder, encode
-
-from echodrive.errors import ConfigError, LinkError
 
 #: Nominal bits of a CAN 2.0A data frame besides its data (SOF, ID, control,
 #: CRC, ACK, EOF, intermission), bit stuffing not counted.
@@ -550,6 +549,7 @@ class VirtualCanTransport(CanTransport):
 
     def __init__(self, injector: FaultInjector, channel: str, pace: bool = False) -> None:
         import can
+
         from echodrive.firmware_bridge.can_codec import DEFAULT_BITRATE
 
         super().__init__(injector, DEFAULT_BITRATE, pace)

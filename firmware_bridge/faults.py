@@ -16,9 +16,9 @@ import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from echodrive.firmware_bridge.messages import NO_ECHO_MM, SensorStatus
 
 from echodrive.errors import ConfigError
+from echodrive.firmware_bridge.messages import NO_ECHO_MM, SensorStatus
 from echodrive.layout import NUM_SENSORS
 
 #: Added to the emulator seed to seed the fault generator, so the fault stream

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
+from echodrive.cli import main
+from echodrive.errors import ConfigError
 from echodrive.firmware_bridge.faults import (
     FaultInjector,
     FaultSpec,
@@ -14,9 +17,6 @@ from echodrive.firmware_bridge.faults import (
 )
 from echodrive.firmware_bridge.messages import NO_ECHO_MM, SensorFrame, SensorStatus
 from echodrive.firmware_bridge.protocol import FrameDecoder, encode
-
-from echodrive.cli import main
-from echodrive.errors import ConfigError
 
 
 def _frames(n: int) -> list[bytes]:
