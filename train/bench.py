@@ -34,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _train_all(args: argparse.Namespace, algos: list[str]) -> dict[str, dict[str, Any]]:
     """Run ``echodrive train`` per learner, ``--jobs`` at a time; summaries by algo."""
-    pending = list(algos)
+    # The slowest learner first, so it is never the one left running alone at the end.
+    pending = sorted(algos, key=lambda a: a != "mlp-sarsa")
     running: dict[str, tuple[subprocess.Popen, float]] = {}
     summaries: dict[str, dict[str, Any]] = {}
     try:
@@ -84,6 +85,7 @@ def _train_all(args: argparse.Namespace, algos: list[str]) -> dict[str, dict[str
 def _score_rule(iterations: int, seed: int) -> dict[str, Any]:
     """The rule baseline over ``iterations`` episodes on training seeds, like a learner."""
     import numpy as np
+
     from echodrive.sim import UrbanVectorEnv
     from echodrive.sim.baselines import POLICIES
     from echodrive.train.loop import train_reset_seed
@@ -218,6 +220,7 @@ def _closing_note(result: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Train, evaluate, plot and report (see the module docstring)."""
+    from echodrive.errors import ConfigError
     from echodrive.sim import get_scenario, scenario_hash
     from echodrive.train.checkpoint import atomic_write_json
     from echodrive.train.evaluate import (
@@ -228,8 +231,6 @@ def run(args: argparse.Namespace) -> int:
     )
     from echodrive.train.loop import WINDOW_NOTE
     from echodrive.train.plots import write_plots
-
-    from echodrive.errors import ConfigError
 
     start = time.monotonic()
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
@@ -243,8 +244,15 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"{', '.join(taken)}: already exist; choose a new --out")
     args.out.mkdir(parents=True, exist_ok=True)
 
-    summaries = _train_all(args, algos)
-    summaries["rule"] = _score_rule(args.iterations, args.seed)
+    import concurrent.futures
+    import multiprocessing
+
+    # The rule baseline's 17,500 episodes run in a worker beside the training jobs.
+    ctx = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=ctx) as pool:
+        rule_future = pool.submit(_score_rule, args.iterations, args.seed)
+        summaries = _train_all(args, algos)
+        summaries["rule"] = rule_future.result()
     result: dict[str, Any] = {"algorithms": {}}
     for name in (*algos, "rule"):
         t0 = time.monotonic()

@@ -27,12 +27,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from echodrive.deploy.discretize import num_states, validate_edges
-from echodrive.train.config import ALGOS, TABULAR_ALGOS, hyperparameters_from_json
 
 from echodrive import __version__
+from echodrive.deploy.discretize import num_states, validate_edges
 from echodrive.errors import ConfigError, ModelFormatError
 from echodrive.layout import Action
+from echodrive.train.config import ALGOS, TABULAR_ALGOS, hyperparameters_from_json
 
 if TYPE_CHECKING:
     from echodrive.train.networks import QNetwork

@@ -45,6 +45,7 @@ def _new_config(args: argparse.Namespace) -> dict[str, Any]:
     """Validate the arguments of a new run and build its config (nothing is written)."""
     import dataclasses
 
+    from echodrive.errors import ConfigError
     from echodrive.sim import get_scenario, scenario_hash
     from echodrive.train.checkpoint import make_config
     from echodrive.train.config import (
@@ -53,8 +54,6 @@ def _new_config(args: argparse.Namespace) -> dict[str, Any]:
         default_hyperparameters,
         hyperparameters_to_json,
     )
-
-    from echodrive.errors import ConfigError
 
     if args.algo is None:
         raise ConfigError("--algo is required for a new run (q-learning, sarsa or mlp-sarsa)")
@@ -87,10 +86,9 @@ def _new_config(args: argparse.Namespace) -> dict[str, Any]:
 
 def _resume_config(args: argparse.Namespace) -> tuple[dict[str, Any], bool]:
     """Read the run's config, check the arguments agree; returns (config, changed)."""
+    from echodrive.errors import ConfigError, ModelFormatError
     from echodrive.sim import get_scenario, scenario_hash
     from echodrive.train.checkpoint import CONFIG_FILE, load_checkpoint, read_config
-
-    from echodrive.errors import ConfigError, ModelFormatError
 
     config = read_config(args.out)
     path = args.out / CONFIG_FILE
@@ -130,10 +128,9 @@ def _resume_config(args: argparse.Namespace) -> tuple[dict[str, Any], bool]:
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Train a new run, or ``--resume`` one; Ctrl-C saves a checkpoint and exits 0."""
+    from echodrive.errors import ConfigError
     from echodrive.train.checkpoint import CONFIG_FILE, atomic_write_json
     from echodrive.train.loop import train_run
-
-    from echodrive.errors import ConfigError
 
     if args.checkpoint_every <= 0:
         raise ConfigError(f"--checkpoint-every must be positive, got {args.checkpoint_every}")

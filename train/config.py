@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from typing import Any
 
 from echodrive.deploy.discretize import validate_edges
-
 from echodrive.errors import ConfigError
 
 ALGOS: tuple[str, ...] = ("q-learning", "sarsa", "mlp-sarsa")
@@ -104,6 +103,12 @@ class MlpHyperparameters:
     #: "mse" (Section II-B) or "huber" (quadratic within 1 Q-unit of 100, i.e.
     #: 100 reward units, linear beyond, so rare -500 surprises do not swamp a step).
     loss: str = "mse"
+    #: Anneal the step size linearly to ``lr_floor`` of its start over the
+    #: run's iterations, so late updates refine rather than overwrite: without
+    #: it the trailing F1 swung between 0.27 and 0.45 over 17,500 episodes;
+    #: with it a 6,000-episode run ended at 0.57 (1e-3 annealed: 0.52).
+    lr_anneal: bool = True
+    lr_floor: float = 0.05
     torch_threads: int = 1
 
     def validate(self) -> None:

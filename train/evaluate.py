@@ -23,9 +23,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from echodrive.train.metrics import Outcome, f1_score, outcome_of
 
 from echodrive.errors import ConfigError, ModelFormatError
+from echodrive.train.metrics import Outcome, f1_score, outcome_of
 
 EVAL_MAX_STEPS = 1000  # [steps] per scored episode, as in training
 FREE_DRIVE_CAP_M = 20_000.0  # [m] collision-free drives stop here
@@ -103,7 +103,9 @@ def policy_from_model_file(path: str | Path) -> GreedyPolicy:
     scenario = meta.get("scenario") if isinstance(meta, dict) else None
     scenario_hash = meta.get("scenario_hash") if isinstance(meta, dict) else None
     kind = str(getattr(policy, "kind", Path(path).suffix.lstrip(".")))
-    return GreedyPolicy(kind, str(path), scenario, scenario_hash, policy.act_batch)
+    algo = meta.get("algo") if isinstance(meta, dict) else None
+    name = f"{algo} ({kind})" if algo else kind
+    return GreedyPolicy(name, str(path), scenario, scenario_hash, policy.act_batch)
 
 
 def policy_from_baseline(name: str, seed: int = 0) -> GreedyPolicy:

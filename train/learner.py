@@ -13,9 +13,9 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
-from echodrive.train.checkpoint import Checkpoint
 
 from echodrive.layout import Action
+from echodrive.train.checkpoint import Checkpoint
 
 
 @dataclass(frozen=True)
@@ -46,6 +46,8 @@ class Learner(Protocol):
     def greedy(self, features: np.ndarray) -> np.ndarray: ...
 
     def update(self, t: Transition) -> float | None: ...
+
+    def schedule(self, episodes_done: int, budget: int) -> None: ...
 
     def save(self, run_dir: Path, config: dict, iterations_done: int, state: dict) -> Path: ...
 

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from echodrive.train.checkpoint import (
     METRICS_FILE,
     SUMMARY_FILE,
@@ -222,6 +223,7 @@ class _Stepper:
             counted = _record_finished(run, rows, info, self.ep_return, self.epsilon, budget)
             self.ep_return[rows] = 0.0
             self.epsilon = self.hp.epsilon.value(run.tracker.episodes)
+            learner.schedule(run.tracker.episodes, budget)
             # Fresh episodes start with an action chosen in their own first state.
             fresh = learner.greedy(next_feats[rows])
             next_actions[rows] = epsilon_greedy(fresh, self.epsilon, self.rng)
@@ -239,8 +241,9 @@ def train_run(
     should_stop: Callable[[], bool] = lambda: False,
 ) -> dict[str, Any]:
     """Train (or resume) the run in ``run_dir`` described by ``config``; returns the summary."""
-    from echodrive.sim import UrbanVectorEnv
     from tqdm import tqdm
+
+    from echodrive.sim import UrbanVectorEnv
 
     run_dir = Path(run_dir)
     algo, seed, budget = config["algo"], int(config["seed"]), int(config["iterations"])
@@ -267,6 +270,7 @@ def train_run(
     next_ckpt = (run.tracker.episodes // checkpoint_every + 1) * checkpoint_every
     interrupted = False
     try:
+        learner.schedule(run.tracker.episodes, budget)
         stepper = _Stepper(env, learner, hp, rng, run, train_reset_seed(seed, run.tracker.episodes))
         while run.tracker.episodes < budget:
             if should_stop():

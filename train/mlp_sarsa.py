@@ -18,13 +18,13 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from echodrive.errors import ModelFormatError
+from echodrive.layout import NUM_SENSORS
 from echodrive.train.checkpoint import Checkpoint, build_q_network, save_mlp_checkpoint
 from echodrive.train.config import MlpHyperparameters
 from echodrive.train.learner import Transition
 from echodrive.train.networks import QNetwork
-
-from echodrive.errors import ModelFormatError
-from echodrive.layout import NUM_SENSORS
 
 
 class ReplayBuffer:
@@ -174,6 +174,14 @@ class MlpSarsaLearner:
         if not ready or self.vector_steps % self.hp.train_every:
             return None
         return self.gradient_step(self.buffer.sample(self.hp.batch_size, self.rng))
+
+    def schedule(self, episodes_done: int, budget: int) -> None:
+        """Set Adam's step size for the run's progress (``lr_anneal``)."""
+        if not self.hp.lr_anneal:
+            return
+        frac = 1.0 - (1.0 - self.hp.lr_floor) * min(1.0, episodes_done / max(1, budget))
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.hp.learning_rate * frac
 
     def save(self, run_dir: Path, config: dict, iterations_done: int, state: dict) -> Path:
         """Write ``checkpoint.pt`` (tensors and plain types only)."""

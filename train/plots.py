@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from echodrive.train.checkpoint import METRICS_FILE, atomic_write_bytes, read_config
 from echodrive.train.metrics import read_metrics
 

@@ -21,12 +21,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from echodrive.deploy.discretize import num_states, state_index, validate_edges
+from echodrive.layout import Action
 from echodrive.train.checkpoint import Checkpoint, check_q_table, save_tabular_checkpoint
 from echodrive.train.config import TABULAR_ALGOS, TabularHyperparameters
 from echodrive.train.learner import Transition
-
-from echodrive.layout import Action
 
 NUM_ACTIONS = len(Action)
 
@@ -73,6 +73,9 @@ class TabularLearner:
         mean_td = np.bincount(inverse, weights=td_error) / counts
         flat[unique] += (1.0 - (1.0 - self.hp.learning_rate) ** counts) * mean_td
         return None
+
+    def schedule(self, episodes_done: int, budget: int) -> None:
+        """The learning rate stays the paper's constant 0.1."""
 
     def save(self, run_dir: Path, config: dict, iterations_done: int, state: dict) -> Path:
         """Write ``checkpoint.npz``."""

@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
+from echodrive.errors import ModelFormatError
 from echodrive.train.checkpoint import (
     CONFIG_FILE,
     MLP_CHECKPOINT,
@@ -18,8 +20,6 @@ from echodrive.train.checkpoint import (
 )
 from echodrive.train.config import TABULAR_BIN_EDGES_M
 from echodrive.train.networks import QNetwork
-
-from echodrive.errors import ModelFormatError
 
 
 def _copy(run: Path, tmp_path: Path) -> Path:

@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+
 from echodrive.deploy.discretize import DEFAULT_BIN_EDGES_M, num_states, state_index
+from echodrive.layout import NO_ECHO_M, RANGE_MIN_M, Action
 from echodrive.train.config import (
     EpsilonSchedule,
     MlpHyperparameters,
@@ -15,8 +17,6 @@ from echodrive.train.config import (
 from echodrive.train.learner import Transition, epsilon_greedy
 from echodrive.train.mlp_sarsa import MlpSarsaLearner, ReplayBuffer
 from echodrive.train.tabular import TabularLearner, td_targets
-
-from echodrive.layout import NO_ECHO_M, RANGE_MIN_M, Action
 
 
 def _one(s: int, a: int, r: float, s2: int, a2: int, term: bool) -> Transition:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import pytest
+
+from echodrive.errors import ModelFormatError
 from echodrive.train.metrics import (
     METRICS_COLUMNS,
     EpisodeRecord,
@@ -14,8 +16,6 @@ from echodrive.train.metrics import (
     read_metrics,
     truncate_metrics,
 )
-
-from echodrive.errors import ModelFormatError
 
 
 def test_f1_score_matches_the_papers_table3_rows():

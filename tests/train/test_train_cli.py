@@ -12,8 +12,9 @@ import time
 from pathlib import Path
 
 import pytest
-from echodrive.train.checkpoint import load_run
 from train_cli_helpers import TINY_ITERATIONS, cli_env, run_cli
+
+from echodrive.train.checkpoint import load_run
 
 
 def _episodes(run: Path) -> list[int]:
@@ -50,8 +51,23 @@ def test_evaluate_a_run_as_json(tiny_runs):
     assert [e["seed"] for e in result["episodes"]] == [10000, 10001, 10002]
 
 
+@pytest.mark.parametrize(("algo", "model"), [("mlp-sarsa", "policy.onnx"), ("sarsa", "qtable.npz")])
+def test_evaluating_the_exported_model_equals_evaluating_the_run(tiny_runs, tmp_path, algo, model):
+    export = run_cli("export", str(tiny_runs[algo]), "--out", str(tmp_path / "x"))
+    assert export.returncode == 0, export.stderr
+    results = []
+    for target in (tiny_runs[algo], tmp_path / "x" / model):
+        proc = run_cli(
+            "evaluate", str(target), "--seeds", "10000-10003", "--no-free-drive", "--json"
+        )
+        assert proc.returncode == 0, proc.stderr
+        results.append(json.loads(proc.stdout))
+    assert results[0]["episodes"] == results[1]["episodes"]
+
+
 def test_evaluate_baseline_with_free_drive_matches_single_env_episodes():
     import numpy as np
+
     from echodrive.sim import UrbanEnv
     from echodrive.sim.baselines import POLICIES
 

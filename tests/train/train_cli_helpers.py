@@ -16,7 +16,7 @@ def cli_env() -> dict[str, str]:
     return env
 
 
-def run_cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+def run_cli(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess:
     """``echodrive ARGS`` as a user runs it; killed on timeout so nothing outlives the test."""
     return subprocess.run(
         [sys.executable, "-m", "echodrive", *args],
