@@ -525,6 +525,27 @@ def test_can_virtual_lockstep_matches_simulation_and_detects_flips():
 # ---------------------------------------------------------------- the CLI
 
 
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--scenario", "bogus"], "unknown scenario 'bogus'"),
+        (["--max-steps", "0"], "max_steps=0 must be >= 1"),
+        (["--episodes", "0"], "--episodes 0: must be >= 1"),
+        (["--port", "/nonexistent/dir/tty"], "folder /nonexistent/dir does not exist"),
+        (["--summary", "/nonexistent/s.json"], "--summary /nonexistent/s.json: folder"),
+        (["--link-kind", "can", "--faults", "rxflip=0.1"], "rxdrop/rxflip act on serial"),
+        (["--faults", "stall=3"], "stall: expected stall=AT:DURATION_S"),
+    ],
+)
+def test_cli_bad_input_exits_2_with_a_clear_message(args, needle, capsys):
+    from echodrive.cli import main
+
+    assert main(["emulate", *args]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("echodrive: error: ") and needle in err
+    assert "Traceback" not in err
+
+
 def _start_cli(*args: str, tmp_path: Path) -> subprocess.Popen:
     env = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
     return subprocess.Popen(
