@@ -104,7 +104,7 @@ def _drive(args: argparse.Namespace, stop: threading.Event) -> int:
     from echodrive.deploy.carconfig import load_car_config
     from echodrive.deploy.policy import load_policy
     from echodrive.deploy.runtime import ControlLoop, RunLimits, StopReason
-    from echodrive.deploy.telemetry import TelemetryWriter, write_json_atomic
+    from echodrive.deploy.telemetry import write_json_atomic
     from echodrive.errors import ConfigError
     from echodrive.firmware_bridge.link import open_link, parse_link_url
 
@@ -114,19 +114,7 @@ def _drive(args: argparse.Namespace, stop: threading.Event) -> int:
     if args.summary and not Path(args.summary).resolve().parent.is_dir():
         raise ConfigError(f"--summary {args.summary}: folder does not exist")
     policy = load_policy(args.model, expected_layout=car.expected_layout())
-    telemetry = None
-    if args.telemetry:
-        header = {
-            "model": str(args.model),
-            "model_kind": policy.kind,
-            "link": args.link,
-            "car": car.name,
-            "sensor_angles_deg": list(car.sensor_angles_deg),
-            "wire_duty_permille": [list(d) for d in car.wire_duty_permille],
-        }
-        telemetry = TelemetryWriter(
-            args.telemetry, header, fsync_period_s=car.timing.telemetry_fsync_period_s
-        )
+    telemetry = _open_telemetry(args, car, policy.kind) if args.telemetry else None
     loop = ControlLoop(policy, args.link, car, open_link, telemetry=telemetry)
     try:
         loop.open()  # LinkError (no port, busy, permission) -> exit 2, nothing was driven
@@ -149,14 +137,28 @@ def _drive(args: argparse.Namespace, stop: threading.Event) -> int:
         _finish_files(args, telemetry, summary, write_json_atomic)
     log.info(
         "stopped (%s): %d cycles, %d frames lost, %d invalid, %d watchdog trips, %d reconnects",
-        summary["stop_reason"],
-        summary["cycles"],
-        summary["frames_lost"],
-        summary["frames_invalid"],
+        *(summary[k] for k in ("stop_reason", "cycles", "frames_lost", "frames_invalid")),
         len(summary["watchdog_trips"]),
         len(summary["reconnects"]),
     )
     return 0 if error is None else 1
+
+
+def _open_telemetry(args: argparse.Namespace, car, model_kind: str):
+    """The run's telemetry writer, its header saying what drove on which link."""
+    from echodrive.deploy.telemetry import TelemetryWriter
+
+    header = {
+        "model": str(args.model),
+        "model_kind": model_kind,
+        "link": args.link,
+        "car": car.name,
+        "sensor_angles_deg": list(car.sensor_angles_deg),
+        "wire_duty_permille": [list(d) for d in car.wire_duty_permille],
+    }
+    return TelemetryWriter(
+        args.telemetry, header, fsync_period_s=car.timing.telemetry_fsync_period_s
+    )
 
 
 def _finish_files(args: argparse.Namespace, telemetry, summary: dict, write_json) -> None:
@@ -164,10 +166,11 @@ def _finish_files(args: argparse.Namespace, telemetry, summary: dict, write_json
     vanished disk is logged, and one failing file does not cost the other."""
     if telemetry is not None:
         try:
-            telemetry.write_event(
-                telemetry.now_s(), "end", **{k: summary[k] for k in END_EVENT_KEYS}
-            )
-            telemetry.close()
+            try:
+                end = {k: summary[k] for k in END_EVENT_KEYS}
+                telemetry.write_event(telemetry.now_s(), "end", **end)
+            finally:
+                telemetry.close()
         except OSError as exc:
             log.error("telemetry %s could not be finished: %s", args.telemetry, exc)
     if args.summary:

@@ -600,7 +600,7 @@ class PtyDevice:
             self.send_frame(seq)
             first, until = len(self.commands), time.monotonic() + 0.1
             while time.monotonic() < until and not self._answered(seq, first):
-                self.read(until - time.monotonic())
+                self.read(max(0.0, until - time.monotonic()))
             answered += self._answered(seq, first)
             seq = (seq + 1) % 256
 
@@ -635,7 +635,8 @@ def test_signal_sends_stop_flushes_telemetry_and_exits_0(signum, table_model, tm
     last = device.commands[-1]
     assert last.action == Action.STOP and (last.left_permille, last.right_permille) == (0, 0)
     s = json.loads(summ.read_text())
-    assert s["stop_reason"] == "requested" and s["cycles"] >= 20
+    answered = [(int(c.action), c.answers_seq) for c in device.commands]
+    assert s["stop_reason"] == "requested" and s["cycles"] >= 20, (s, answered)
     run = read_telemetry(tel).runs[0]
     assert len(run.t_s) == s["cycles"]
     assert run.events[-1]["kind"] == "end"
