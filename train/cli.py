@@ -88,7 +88,12 @@ def _resume_config(args: argparse.Namespace) -> tuple[dict[str, Any], bool]:
     """Read the run's config, check the arguments agree; returns (config, changed)."""
     from echodrive.errors import ConfigError, ModelFormatError
     from echodrive.sim import get_scenario, scenario_hash
-    from echodrive.train.checkpoint import CONFIG_FILE, load_checkpoint, read_config
+    from echodrive.train.checkpoint import (
+        CONFIG_FILE,
+        checkpoint_file,
+        load_checkpoint,
+        read_config,
+    )
 
     config = read_config(args.out)
     path = args.out / CONFIG_FILE
@@ -113,13 +118,15 @@ def _resume_config(args: argparse.Namespace) -> tuple[dict[str, Any], bool]:
             f"{path}: scenario {config['scenario']!r} has changed since this run was started "
             f"(hash {config['scenario_hash'][:12]} vs now {current[:12]}); start a new run"
         )
-    ckpt = load_checkpoint(args.out, config)
+    done = 0
+    if (args.out / checkpoint_file(config["algo"])).exists():
+        done = load_checkpoint(args.out, config).iterations_done
+    # else: killed before its first checkpoint; train_run starts it afresh.
     changed = False
     if args.iterations is not None and args.iterations != config["iterations"]:
-        if args.iterations < ckpt.iterations_done:
+        if args.iterations < done:
             raise ConfigError(
-                f"--iterations {args.iterations} is below the "
-                f"{ckpt.iterations_done} already done in {args.out}"
+                f"--iterations {args.iterations} is below the {done} already done in {args.out}"
             )
         config = {**config, "iterations": args.iterations}
         changed = True
@@ -129,7 +136,7 @@ def _resume_config(args: argparse.Namespace) -> tuple[dict[str, Any], bool]:
 def cmd_train(args: argparse.Namespace) -> int:
     """Train a new run, or ``--resume`` one; Ctrl-C saves a checkpoint and exits 0."""
     from echodrive.errors import ConfigError
-    from echodrive.train.checkpoint import CONFIG_FILE, atomic_write_json
+    from echodrive.train.checkpoint import CONFIG_FILE, atomic_write_json, checkpoint_file
     from echodrive.train.loop import train_run
 
     if args.checkpoint_every <= 0:
@@ -158,7 +165,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         summary = train_run(
             out,
             config,
-            resume=args.resume,
+            resume=args.resume and (out / checkpoint_file(config["algo"])).exists(),
             checkpoint_every=args.checkpoint_every,
             progress=not args.no_progress,
             should_stop=lambda: stop["flag"],

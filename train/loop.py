@@ -250,7 +250,11 @@ def train_run(
     hp = hyperparameters_from_json(algo, config["hyperparameters"], str(run_dir / "config.json"))
     rng = np.random.default_rng(seed)
     learner = make_learner(algo, hp, rng, seed)
-    run = _restore(run_dir, config, learner, rng) if resume else _Run(F1Tracker(), 0.0, 0)
+    if resume:
+        run = _restore(run_dir, config, learner, rng)
+    else:  # a new run, or one killed before its first checkpoint: no rows count yet
+        truncate_metrics(run_dir / METRICS_FILE, 0)
+        run = _Run(F1Tracker(), 0.0, 0)
     env = UrbanVectorEnv(
         hp.num_envs,
         config["scenario"],

@@ -150,8 +150,9 @@ def test_mlp_sarsa_target_uses_a_prime_not_the_max():
         s2, np.zeros(8, np.int64), np.full(8, 5.0, np.float32), s2, a2, np.zeros(8, bool)
     )
     target = learner.td_targets(batch).numpy()
-    np.testing.assert_allclose(target, 5.0 + 0.9 * q_next[np.arange(8), a2], rtol=1e-5)
-    assert not np.allclose(target, 5.0 + 0.9 * q_next.max(axis=1))
+    gamma = learner.hp.discount
+    np.testing.assert_allclose(target, 5.0 + gamma * q_next[np.arange(8), a2], rtol=1e-5)
+    assert not np.allclose(target, 5.0 + gamma * q_next.max(axis=1))
     crashed = Transition(s2, batch.actions, batch.rewards, s2, a2, np.ones(8, bool))
     np.testing.assert_allclose(learner.td_targets(crashed).numpy(), 5.0)
 

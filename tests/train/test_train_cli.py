@@ -156,6 +156,18 @@ def test_resume_extends_a_run_with_a_continuing_metrics_csv(tiny_runs, tmp_path)
     assert json.loads((run / "config.json").read_text())["iterations"] == 45
 
 
+def test_resume_before_the_first_checkpoint_starts_afresh(tiny_runs, tmp_path):
+    import shutil
+
+    run = tmp_path / "early"
+    run.mkdir()
+    shutil.copy(tiny_runs["q-learning"] / "config.json", run / "config.json")
+    (run / "metrics.csv").write_text((tiny_runs["q-learning"] / "metrics.csv").read_text()[:200])
+    proc = run_cli("train", "--resume", "--out", str(run), "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    assert _episodes(run) == list(range(1, TINY_ITERATIONS + 1))
+
+
 def _start_training(out: Path, *extra: str) -> subprocess.Popen:
     cmd = [
         sys.executable,
