@@ -372,9 +372,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Print the JSON report; exit 1 if the fuzz saw an exception or a guaranteed class failed."""
-    from echodrive.firmware_bridge import protocol
-
     from echodrive.errors import ConfigError
+    from echodrive.firmware_bridge import protocol
 
     for name in ("fuzz_inputs", "frames", "workers"):
         if getattr(args, name) < 1:

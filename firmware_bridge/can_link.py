@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 
 import can
+
 from echodrive.firmware_bridge.can_codec import CanDecoder, CanEncoder, Node, frame_ids
 from echodrive.firmware_bridge.link import (
     DEFAULT_SEND_TIMEOUT_S,

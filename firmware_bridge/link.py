@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 from urllib.parse import parse_qsl
 
+from echodrive.errors import ConfigError, LinkError, ProtocolError
 from echodrive.firmware_bridge.messages import (
     DeviceStatus,
     Heartbeat,
@@ -37,8 +38,6 @@ from echodrive.firmware_bridge.messages import (
     MotorCommand,
     SensorFrame,
 )
-
-from echodrive.errors import ConfigError, LinkError, ProtocolError
 
 log = logging.getLogger(__name__)
 

@@ -25,6 +25,7 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from echodrive.errors import ProtocolError
 from echodrive.firmware_bridge.cobs import cobs_decode, cobs_encode
 from echodrive.firmware_bridge.crc import CRC_NAME, crc16
 from echodrive.firmware_bridge.messages import (
@@ -42,8 +43,6 @@ from echodrive.firmware_bridge.messages import (
     SensorStatus,
     WatchdogState,
 )
-
-from echodrive.errors import ProtocolError
 from echodrive.layout import NUM_SENSORS, Action
 
 __all__ = [

@@ -6,11 +6,11 @@ import collections
 import time
 
 import serial
+
+from echodrive.errors import LinkError
 from echodrive.firmware_bridge import protocol
 from echodrive.firmware_bridge.link import Link, LinkUrl, open_error
 from echodrive.firmware_bridge.messages import Message
-
-from echodrive.errors import LinkError
 
 READ_CHUNK_BYTES = 4096  # upper bound per read; a sensor frame is a few dozen bytes
 

@@ -23,6 +23,7 @@ import tty
 from dataclasses import dataclass
 
 import can
+
 from echodrive.firmware_bridge.can_codec import DEFAULT_BITRATE
 
 OK = b"\r"

@@ -10,11 +10,10 @@ suite does without a loopback adapter.
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from hil_helpers import cli
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
@@ -32,11 +31,6 @@ def real_link(request) -> str | None:
 def needs_emulator(real_link):
     if real_link is not None:
         pytest.skip("needs the device emulator (fault injection / simulator ground truth)")
-
-
-def cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "echodrive", *map(str, args)],
-                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
 
 
 def _train_and_export(root: Path, algo: str, iterations: int) -> Path:

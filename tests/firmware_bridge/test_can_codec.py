@@ -7,6 +7,10 @@ import re
 import can
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from echodrive.errors import ProtocolError
 from echodrive.firmware_bridge.can_codec import (
     ALIVE_MODULO,
     CRC8_CHECK,
@@ -31,10 +35,6 @@ from echodrive.firmware_bridge.messages import (
     SensorFrame,
     SensorStatus,
 )
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from echodrive.errors import ProtocolError
 
 U32_MAX = 2**32 - 1
 

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import can
 import pytest
+
+from echodrive.errors import ConfigError, LinkError, ProtocolError
 from echodrive.firmware_bridge import protocol
 from echodrive.firmware_bridge.can_codec import CanDecoder, CanEncoder, Node
 from echodrive.firmware_bridge.link import (
@@ -30,8 +32,6 @@ from echodrive.firmware_bridge.messages import (
     SensorFrame,
 )
 from echodrive.firmware_bridge.slcan_device import SlcanDevice, format_frame, parse_frame
-
-from echodrive.errors import ConfigError, LinkError, ProtocolError
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -13,6 +13,8 @@ from importlib import resources
 
 import numpy as np
 import pytest
+
+from echodrive.errors import ProtocolError
 from echodrive.firmware_bridge import crc, protocol
 from echodrive.firmware_bridge.cobs import cobs_decode, cobs_encode
 from echodrive.firmware_bridge.messages import (
@@ -31,8 +33,6 @@ from echodrive.firmware_bridge.protocol import (
     encode,
     frame_from_body,
 )
-
-from echodrive.errors import ProtocolError
 
 VECTORS = json.loads(
     resources.files("echodrive.firmware_bridge").joinpath("test_vectors.json").read_text()

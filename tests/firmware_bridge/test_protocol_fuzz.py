@@ -5,6 +5,10 @@ from __future__ import annotations
 import dataclasses
 import itertools
 
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from echodrive.errors import ProtocolError
 from echodrive.firmware_bridge.bench import GUARANTEED, Mutation, run_fuzz
 from echodrive.firmware_bridge.messages import (
     MAX_RANGE_MM,
@@ -16,10 +20,6 @@ from echodrive.firmware_bridge.messages import (
     SensorFrame,
 )
 from echodrive.firmware_bridge.protocol import FrameDecoder, decode_frame, encode
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from echodrive.errors import ProtocolError
 
 u8 = st.integers(0, 0xFF)
 u16 = st.integers(0, 0xFFFF)

@@ -5,12 +5,14 @@ host cannot tell apart (a flipped delimiter merges two frames into one bad
 one; a burst without a trailing 0x00 swallows the next frame). So the check
 is on frames lost: the sensor-frame sequence gaps the host counted equal the
 frames the injector made undeliverable, less the DEVICE_STATUS frames among
-them (at most the statuses the host did not receive); the decode errors the
+them (at most the statuses the host did not receive) and less at most two
+sensor frames lost before the first or after the last one the host received
+(a gap is only seen between two received frames); the decode errors the
 host counted lie between one per two undeliverable frames and one per
 undeliverable frame plus one per burst and one per flipped bit (a flip that
-makes a 0x00 splits a frame in two bad ones). Frames the device sends before the
-runtime has opened the port (lockstep re-sends during its start-up) are not
-faults and are not compared.
+makes a 0x00 splits a frame in two bad ones). The device sends only while a
+host has the port open, so every frame it sent is accounted for: received by
+the host or made undeliverable by the injector.
 """
 
 from __future__ import annotations
@@ -37,16 +39,20 @@ def _run(model, tmp_path, faults: str, *, episodes=None, steps=600, link_kind="s
 
 
 @pytest.mark.parametrize(
-    "faults", ["drop=0.002", "flip=0.0005", "burst=0.05:6", "drop=0.001,flip=0.0002,burst=0.02:4"]
+    "faults", ["drop=0.003", "flip=0.001", "burst=0.05:6", "drop=0.002,flip=0.0005,burst=0.02:4"]
 )
 def test_byte_faults_are_detected_as_injected(faults, onnx_model, tmp_path, needs_emulator):
-    s, emu, run = _run(onnx_model, tmp_path, faults, episodes=2)
+    s, emu, run = _run(onnx_model, tmp_path, faults, steps=800)
     inj = emu["faults_injected"]
     undeliverable = inj["frames_undeliverable"]
     assert undeliverable > 0, "the fault rate injected nothing; raise it"
     statuses_lost = emu["frames"]["status_frames_sent"] - run["link_counters"]["statuses_received"]
     lost = run["link_counters"]["lost_frames"]
-    assert undeliverable - statuses_lost <= lost <= undeliverable
+    assert undeliverable - statuses_lost - 2 <= lost <= undeliverable
+    in_flight = (
+        emu["frames"]["messages_sent"] - undeliverable - run["link_counters"]["frames_received"]
+    )
+    assert 0 <= in_flight <= 1
     detected = s["frames"]["sensor_corrupt_detected"]
     assert (
         (undeliverable + 1) // 2 <= detected <= undeliverable + inj["bursts"] + inj["bits_flipped"]
@@ -55,7 +61,7 @@ def test_byte_faults_are_detected_as_injected(faults, onnx_model, tmp_path, need
 
 
 def test_flipped_bits_over_can_are_detected(table_model, tmp_path, needs_emulator):
-    s, emu, run = _run(table_model, tmp_path, "flip=0.0005", episodes=2, link_kind="can")
+    s, emu, run = _run(table_model, tmp_path, "flip=0.001", steps=500, link_kind="can")
     assert emu["faults_injected"]["frames_corrupted"] > 0
     assert (
         s["frames"]["sensor_corrupt_detected"] + run["link_counters"].get("incomplete_messages", 0)

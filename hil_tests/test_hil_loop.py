@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from conftest import cli
+from hil_helpers import cli
 
 from echodrive.hil import HilSpec, run_hil
 

@@ -1,0 +1,6 @@
+"""Shared test settings: headless pygame everywhere."""
+
+import os
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
