@@ -101,10 +101,10 @@ def run_command(args: argparse.Namespace) -> int:
 
 
 def _drive(args: argparse.Namespace, stop: threading.Event) -> int:
+    from echodrive.atomic import write_json_atomic
     from echodrive.deploy.carconfig import load_car_config
     from echodrive.deploy.policy import load_policy
     from echodrive.deploy.runtime import ControlLoop, RunLimits, StopReason
-    from echodrive.deploy.telemetry import write_json_atomic
     from echodrive.errors import ConfigError
     from echodrive.firmware_bridge.link import open_link, parse_link_url
 

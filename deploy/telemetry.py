@@ -16,20 +16,18 @@ docs/runtime.md.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
-import tempfile
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import BinaryIO
 
 import numpy as np
 
+from echodrive.atomic import atomic_output
 from echodrive.errors import EchodriveError
 from echodrive.firmware_bridge.messages import NO_ECHO_MM
 from echodrive.layout import ACTION_NAMES, NO_ECHO_M, NUM_SENSORS
@@ -44,33 +42,6 @@ OUTAGE_EVENTS = frozenset({"watchdog_trip", "link_lost"})
 
 class TelemetryFormatError(EchodriveError):
     """A telemetry file is missing, foreign or corrupt before its last line."""
-
-
-@contextlib.contextmanager
-def atomic_output(path: str | Path) -> Iterator[BinaryIO]:
-    """A binary file that appears at ``path`` whole or not at all.
-
-    Written to a temporary file in the same folder, fsynced, then renamed over
-    ``path``; on any error the temporary file is removed and ``path`` is left
-    as it was.
-    """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def write_json_atomic(path: str | Path, obj: object) -> None:
-    """Write ``obj`` as indented JSON, atomically (see :func:`atomic_output`)."""
-    with atomic_output(path) as fh:
-        fh.write((json.dumps(obj, indent=2, sort_keys=True) + "\n").encode("utf-8"))
 
 
 def _num(x: float) -> str:

@@ -7,14 +7,14 @@ command runs.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import signal
 import sys
-import tempfile
 import threading
 from pathlib import Path
+
+from echodrive.atomic import write_json_atomic
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -59,23 +59,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="lockstep: wait this long for the command answering a frame (default 50)",
     )
     p.set_defaults(func=run_emulate)
-
-
-def write_json_atomic(path: str | os.PathLike, data: dict) -> None:
-    """Write ``data`` as JSON via a temp file in the same folder, fsync, os.replace."""
-    target = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 def _config_from_args(args: argparse.Namespace):

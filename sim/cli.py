@@ -41,6 +41,7 @@ def run(args: argparse.Namespace) -> int:
 def _screenshot(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from echodrive.atomic import atomic_output
     from echodrive.sim import UrbanEnv
     from echodrive.sim.baselines import POLICIES
 
@@ -54,11 +55,8 @@ def _screenshot(args: argparse.Namespace) -> int:
     env.render()
     out = args.screenshot
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    env._renderer.save_png(str(tmp))
-    with open(tmp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, out)
+    with atomic_output(out) as fh:
+        env._renderer.save_png(fh)
     env.close()
     crash = f", crashed into {info['collision']}" if info["collision"] else ""
     print(f"wrote {out} after {info['step']} steps, {info['distance_m']:.1f} m{crash}")

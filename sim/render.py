@@ -105,8 +105,9 @@ class Renderer:
             return None
         return np.transpose(pygame.surfarray.array3d(s), (1, 0, 2)).copy()
 
-    def save_png(self, path: str) -> None:
-        pygame.image.save(self.surface, path)
+    def save_png(self, target) -> None:
+        """Write the last frame as PNG to a path or a binary file object."""
+        pygame.image.save(self.surface, target, "png")
 
     def close(self) -> None:
         if self.human:

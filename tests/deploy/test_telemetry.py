@@ -8,12 +8,12 @@ import math
 import numpy as np
 import pytest
 
+from echodrive.atomic import write_json_atomic
 from echodrive.deploy.telemetry import (
     TelemetryFormatError,
     TelemetryWriter,
     read_telemetry,
     summarize,
-    write_json_atomic,
 )
 from echodrive.firmware_bridge.messages import NO_ECHO_MM
 from echodrive.layout import NO_ECHO_M, Action
