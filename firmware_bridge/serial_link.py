@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import select
 import time
 
 import serial
@@ -34,6 +35,12 @@ class SerialLink(Link):
             raise open_error(url, exc) from exc
         self._decoder = protocol.FrameDecoder()
         self._queue: collections.deque[Message] = collections.deque()
+        # Real ports wait in select() and leave pyserial's timeouts alone: every
+        # assignment to port.timeout re-runs tcsetattr (about 8 us, 2-3 per cycle).
+        try:
+            self._fd: int | None = self._port.fileno()
+        except (AttributeError, OSError, serial.SerialException):
+            self._fd = None  # URL handlers such as loop:// have no descriptor
         if url.settle_s > 0:
             time.sleep(url.settle_s)  # boards that reset on open print boot noise first
             try:
@@ -44,7 +51,8 @@ class SerialLink(Link):
 
     def _send_internal(self, message: Message, timeout: float) -> None:
         frame = protocol.encode(message)
-        self._port.write_timeout = timeout
+        if self._port.write_timeout != timeout:
+            self._port.write_timeout = timeout
         try:
             self._port.write(frame)
         except serial.SerialTimeoutException as exc:
@@ -59,13 +67,22 @@ class SerialLink(Link):
             if self._queue:
                 return self._queue.popleft()
             remaining = max(0.0, deadline - time.monotonic())
-            self._port.timeout = remaining
-            waiting = self._port.in_waiting
-            data = self._port.read(min(max(1, waiting), READ_CHUNK_BYTES))
+            data = self._read_some(remaining)
             if data:
                 self._queue.extend(self._decoder.feed(data))
             if remaining <= 0.0 and not self._queue:
                 return None  # one read past the deadline: endless garbage cannot hold us
+
+    def _read_some(self, timeout: float) -> bytes:
+        """Whatever bytes arrive within ``timeout`` [s] (possibly none)."""
+        if self._fd is None:
+            self._port.timeout = timeout
+            waiting = self._port.in_waiting
+            return self._port.read(min(max(1, waiting), READ_CHUNK_BYTES))
+        ready, _, _ = select.select([self._fd], [], [], timeout)
+        if not ready:
+            return b""
+        return self._port.read(READ_CHUNK_BYTES)  # timeout 0: what is there; EIO if gone
 
     def _close_internal(self) -> None:
         self._port.close()
