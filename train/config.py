@@ -89,10 +89,10 @@ class MlpHyperparameters:
     #: Adam step size (Table 2 says 0.9: see module doc); 3e-4 learned faster
     #: than 1e-3 over 3,000 episodes, and Huber loss learned slower than MSE.
     learning_rate: float = 3e-4
-    #: Table 2 says 0.1 (see module doc). 0.95 looks ~2 s (20 steps, 5.6 m)
-    #: ahead, past the 4 m sensor range; over 6,000 episodes it ended at a
-    #: trailing F1 of 0.69 against 0.57 for 0.9.
-    discount: float = 0.95
+    #: Table 2 says 0.1 (see module doc). 0.95 did better over 6,000 episodes
+    #: (trailing F1 0.69 vs 0.57) but worse over the paper's 17,500 (cumulative
+    #: 0.316 vs 0.321, trailing 0.25 vs 0.41, held-out F1 0.18 vs 0.62).
+    discount: float = 0.9
     epsilon: EpsilonSchedule = EpsilonSchedule(start=0.1, end=0.0, decay_episodes=500)
     #: Parallel episodes; with one gradient step per vector step, 64 ran ~2.5x
     #: the env steps/s of 32 and learned about as well per episode.
