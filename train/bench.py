@@ -159,7 +159,7 @@ def _tables(result: dict[str, Any]) -> str:
         lines.append(
             f"{algo:<11} | {entry['f1']:>8.4f} {paper[3] if paper else float('nan'):>8.4f} | "
             f"{ev['f1']:>8.4f} {cpk if cpk is not None else float('nan'):>8.3f} "
-            f"{free if free is not None else float('nan'):>8.2f}"
+            f"{free if free is not None else float('nan'):>8.3f}"
         )
     return "\n".join(lines)
 
