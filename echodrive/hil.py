@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from echodrive.atomic import write_json_atomic
 from echodrive.errors import ConfigError, EchodriveError
 
 STARTUP_TIMEOUT_S = 60.0  # [s] emulator import + pty + announcement (numba cache may compile)
@@ -272,7 +273,7 @@ def hil_command(args: argparse.Namespace) -> int:
     return 0
 
 
-QUICKSTART_ITERATIONS = 3000  # episodes: fits the 3-minute budget on two shared cores
+QUICKSTART_ITERATIONS = 8000  # episodes: ~2 minutes of MLP-SARSA training measured here
 
 
 def _step(title: str, cmd: list[str]) -> None:
@@ -301,12 +302,15 @@ def quickstart_command(args: argparse.Namespace) -> int:
     plot = out / "hil_ranges_actions.png"
     subprocess.run(_cli("telemetry", "summarize", str(hil_dir / "telemetry.jsonl"), "--plot", str(plot)),
                    check=False, stdout=subprocess.DEVNULL)  # fmt: skip
-    (out / "quickstart_summary.json").write_text(json.dumps(summary, indent=2))
+    from echodrive.train.plots import write_plots  # the training machine has matplotlib
+
+    plots = write_plots(out / "plots", [train_dir])
+    write_json_atomic(out / "quickstart_summary.json", summary)
     print("\nquickstart finished in", f"{time.monotonic() - t0:.0f} s")
     print(_table(_hil_rows(summary)))
     print("\nwrote:")
     for path in (train_dir, model_dir / "policy.onnx", model_dir / "export_report.json",
-                 hil_dir / "telemetry.jsonl", plot, *sorted(train_dir.glob("*.png"))):  # fmt: skip
+                 hil_dir / "telemetry.jsonl", plot, *plots):  # fmt: skip
         if path.exists():
             print(f"  {path}")
     return 0

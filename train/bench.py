@@ -220,9 +220,9 @@ def _closing_note(result: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Train, evaluate, plot and report (see the module docstring)."""
+    from echodrive.atomic import write_json_atomic
     from echodrive.errors import ConfigError
     from echodrive.sim import get_scenario, scenario_hash
-    from echodrive.train.checkpoint import atomic_write_json
     from echodrive.train.evaluate import (
         evaluate_policy,
         parse_seeds,
@@ -275,7 +275,7 @@ def run(args: argparse.Namespace) -> int:
     result["closing_note"] = _closing_note(result)
     tables = _tables(result) + "\n\n" + result["closing_note"]
     print(tables, file=sys.stderr if args.json else sys.stdout)
-    atomic_write_json(args.out / "bench.json", result)
+    write_json_atomic(args.out / "bench.json", result)
     if args.json:
         print(json.dumps(result, indent=2))
     return 0

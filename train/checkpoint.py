@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -29,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from echodrive import __version__
+from echodrive.atomic import atomic_write_bytes
 from echodrive.deploy.discretize import num_states, validate_edges
 from echodrive.errors import ConfigError, ModelFormatError
 from echodrive.layout import Action
@@ -37,8 +36,6 @@ from echodrive.train.config import ALGOS, TABULAR_ALGOS, hyperparameters_from_js
 if TYPE_CHECKING:
     from echodrive.train.networks import QNetwork
 
-_UMASK = os.umask(0)
-os.umask(_UMASK)
 RUN_FORMAT = "echodrive-run"
 RUN_FORMAT_VERSION = 1
 CHECKPOINT_FORMAT = "echodrive-checkpoint"
@@ -63,27 +60,6 @@ _REQUIRED_CONFIG_KEYS = (
 def checkpoint_file(algo: str) -> str:
     """The checkpoint file name of ``algo``'s run folder."""
     return TABULAR_CHECKPOINT if algo in TABULAR_ALGOS else MLP_CHECKPOINT
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so readers see the old file or the new one, never half."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp's 0600 would hide runs from other users
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_json(path: str | Path, obj: Any) -> None:
-    """Atomically write ``obj`` as indented JSON."""
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
 def make_config(

@@ -135,8 +135,9 @@ def _resume_config(args: argparse.Namespace) -> tuple[dict[str, Any], bool]:
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Train a new run, or ``--resume`` one; Ctrl-C saves a checkpoint and exits 0."""
+    from echodrive.atomic import write_json_atomic
     from echodrive.errors import ConfigError
-    from echodrive.train.checkpoint import CONFIG_FILE, atomic_write_json, checkpoint_file
+    from echodrive.train.checkpoint import CONFIG_FILE, checkpoint_file
     from echodrive.train.loop import train_run
 
     if args.checkpoint_every <= 0:
@@ -153,7 +154,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         config, changed = _new_config(args), True
         out.mkdir(parents=True, exist_ok=True)
     if changed:
-        atomic_write_json(out / CONFIG_FILE, config)
+        write_json_atomic(out / CONFIG_FILE, config)
 
     stop = {"flag": False}
 

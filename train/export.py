@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from echodrive.atomic import atomic_write_bytes, write_json_atomic
 from echodrive.deploy import cheader
 from echodrive.deploy.discretize import state_index
 from echodrive.deploy.policy import (
@@ -52,13 +53,7 @@ from echodrive.deploy.policy import (
 )
 from echodrive.errors import ConfigError, ModelFormatError
 from echodrive.layout import NUM_SENSORS, RANGE_MAX_M, RANGE_MIN_M
-from echodrive.train.checkpoint import (
-    RunArtifacts,
-    atomic_write_bytes,
-    atomic_write_json,
-    load_run,
-    read_config,
-)
+from echodrive.train.checkpoint import RunArtifacts, load_run, read_config
 from echodrive.train.config import TABULAR_ALGOS
 
 log = logging.getLogger(__name__)
@@ -456,10 +451,10 @@ def export_run(
         if report["passed"]:
             for name in files:
                 os.replace(stage / name, out / name)
-            atomic_write_json(out / REPORT_FILE, report)
+            write_json_atomic(out / REPORT_FILE, report)
             (out / FAILED_REPORT_FILE).unlink(missing_ok=True)
         else:  # its own name: a previous export's files and report stay consistent
-            atomic_write_json(out / FAILED_REPORT_FILE, report)
+            write_json_atomic(out / FAILED_REPORT_FILE, report)
         _fsync_dir(out)
     except BaseException:
         if created:

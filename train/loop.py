@@ -21,12 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from echodrive.train.checkpoint import (
-    METRICS_FILE,
-    SUMMARY_FILE,
-    atomic_write_json,
-    load_checkpoint,
-)
+from echodrive.atomic import write_json_atomic
+from echodrive.train.checkpoint import METRICS_FILE, SUMMARY_FILE, load_checkpoint
 from echodrive.train.config import TABULAR_ALGOS, hyperparameters_from_json
 from echodrive.train.learner import Learner, Transition, epsilon_greedy
 from echodrive.train.metrics import (
@@ -297,5 +293,5 @@ def train_run(
         env.close()
     _save(run_dir, config, learner, run, rng)
     summary = summarize(config, run, interrupted=interrupted)
-    atomic_write_json(run_dir / SUMMARY_FILE, summary)
+    write_json_atomic(run_dir / SUMMARY_FILE, summary)
     return summary

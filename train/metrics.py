@@ -24,8 +24,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from echodrive.atomic import atomic_write_bytes
 from echodrive.errors import ModelFormatError
-from echodrive.train.checkpoint import atomic_write_bytes
 
 #: Iterations at which Table 1 reports TP/FP/FN/F1.
 TABLE1_ITERATIONS: tuple[int, ...] = (4000, 8000, 12000, 16000, 17500)

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from echodrive.train.checkpoint import METRICS_FILE, atomic_write_bytes, read_config
+from echodrive.atomic import atomic_write_bytes
+from echodrive.train.checkpoint import METRICS_FILE, read_config
 from echodrive.train.metrics import read_metrics
 
 SMOOTH_EPISODES = 100  # [episodes] moving average of the noisy per-episode curves
@@ -45,6 +46,7 @@ def write_plots(out_dir: str | Path, run_dirs: list[Path]) -> list[Path]:
     import matplotlib.pyplot as plt
 
     out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
     runs = [(read_config(d)["algo"], read_metrics(d / METRICS_FILE)) for d in run_dirs]
     written = []
 

@@ -10,14 +10,9 @@ import numpy as np
 import pytest
 import torch
 
+from echodrive.atomic import atomic_write_bytes
 from echodrive.errors import ModelFormatError
-from echodrive.train.checkpoint import (
-    CONFIG_FILE,
-    MLP_CHECKPOINT,
-    TABULAR_CHECKPOINT,
-    atomic_write_bytes,
-    load_run,
-)
+from echodrive.train.checkpoint import CONFIG_FILE, MLP_CHECKPOINT, TABULAR_CHECKPOINT, load_run
 from echodrive.train.config import TABULAR_BIN_EDGES_M
 from echodrive.train.networks import QNetwork
 
