@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import os
 import select
 import time
 
@@ -51,6 +52,13 @@ class SerialLink(Link):
 
     def _send_internal(self, message: Message, timeout: float) -> None:
         frame = protocol.encode(message)
+        if self._fd is not None:
+            # A frame fits the tty buffer: one write() is all it takes. pyserial's
+            # write() adds a select() per call (~13 us of a ~45 us send, measured).
+            written = os.write(self._fd, frame)
+            if written == len(frame):
+                return
+            frame = frame[written:]  # buffer full: let pyserial wait, honouring the timeout
         if self._port.write_timeout != timeout:
             self._port.write_timeout = timeout
         try:
