@@ -266,6 +266,8 @@ def hil_command(args: argparse.Namespace) -> int:
             stack.enter_context(tempfile.TemporaryDirectory(prefix="echodrive-hil-"))
         )
         summary = run_hil(spec, workdir)
+        if args.out is None:
+            summary["workdir"] = None  # a temporary folder, removed on return
     if not args.json:
         print(f"HIL over {args.link_kind} ({'realtime' if args.realtime else 'lockstep'}):")
         print(_table(_hil_rows(summary)))
