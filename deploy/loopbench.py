@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import select
-import signal
 import subprocess
 import sys
 import tempfile
@@ -21,6 +19,7 @@ import time
 from pathlib import Path
 
 from echodrive.errors import EchodriveError
+from echodrive.hil import link_url, read_announcement, stop_process
 
 LOOP_STEPS = 5000  # commands per benchmark run
 ANNOUNCE_TIMEOUT_S = 60.0  # [s] for the emulator to print its port (numba may compile)
@@ -45,36 +44,6 @@ def build_bench_model(folder: Path) -> Path:
         if done.returncode != 0:
             raise EchodriveError(f"building the bench model failed: {' '.join(cmd)}\n{done.stderr}")
     return out_dir / "policy.onnx"
-
-
-def _announced_path(proc: subprocess.Popen, timeout_s: float) -> str:
-    """Read the emulator's first stdout line (``serial PATH``) within ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    line = b""
-    while not line.endswith(b"\n"):
-        remaining = deadline - time.monotonic()
-        ready, _, _ = select.select([proc.stdout], [], [], max(0.0, remaining))
-        if not ready:
-            raise EchodriveError(f"echodrive emulate printed no port within {timeout_s:g} s")
-        chunk = os.read(proc.stdout.fileno(), 256)
-        if not chunk:
-            raise EchodriveError(f"echodrive emulate exited early (code {proc.wait()})")
-        line += chunk
-    kind, _, path = line.decode().splitlines()[0].partition(" ")
-    if kind != "serial" or not path:
-        raise EchodriveError(f"unexpected emulator announcement {line!r}")
-    return path
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    """SIGTERM, then SIGKILL if it has not exited within 5 s."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=5.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 def telemetry_write_us(folder: Path, records: int = TELEMETRY_RECORDS) -> tuple[float, float]:
@@ -117,19 +86,21 @@ def run_loop_bench(model_path: str | None, *, steps: int = LOOP_STEPS) -> dict:
             _echodrive("emulate", "--link-kind", "serial", "--mode", "lockstep", "--seed", "0"),
             stdout=subprocess.PIPE,
             stderr=subprocess.DEVNULL,
+            text=True,
             env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
         )
         try:
-            port = _announced_path(emu, ANNOUNCE_TIMEOUT_S)
+            url = link_url(read_announcement(emu, ANNOUNCE_TIMEOUT_S), 115200)
             summary_path = folder / "run-summary.json"
             launched_s = time.monotonic()
             done = subprocess.run(
-                _echodrive("run", "--model", str(model_path), "--link", f"serial:{port}",
+                _echodrive("run", "--model", str(model_path), "--link", url,
                            "--max-steps", str(steps), "--summary", str(summary_path)),
                 capture_output=True, text=True, timeout=RUN_TIMEOUT_S,
             )  # fmt: skip
         finally:
-            _stop(emu)
+            stop_process(emu)
+            emu.stdout.close()
         if done.returncode != 0:
             raise EchodriveError(f"echodrive run failed (exit {done.returncode}):\n{done.stderr}")
         s = json.loads(summary_path.read_text())

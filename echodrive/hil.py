@@ -50,7 +50,7 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "echodrive", *args]
 
 
-def _read_announcement(proc: subprocess.Popen, timeout_s: float) -> str:
+def read_announcement(proc: subprocess.Popen, timeout_s: float) -> str:
     """The emulator's first stdout line (``serial PATH`` / ``can-slcan PATH``)."""
     sel = selectors.DefaultSelector()
     sel.register(proc.stdout, selectors.EVENT_READ)
@@ -78,7 +78,7 @@ def link_url(announcement: str, baud: int) -> str:
     raise EchodriveError(f"unexpected emulator announcement {announcement!r}")
 
 
-def _stop(proc: subprocess.Popen | None, timeout_s: float = 10.0) -> int | None:
+def stop_process(proc: subprocess.Popen | None, timeout_s: float = 10.0) -> int | None:
     """SIGTERM, then SIGKILL if it will not go; returns the exit code."""
     if proc is None:
         return None
@@ -151,7 +151,7 @@ def _run_pair(spec: HilSpec, emu_cmd, run_cmd, emu_log, run_log) -> tuple[int | 
     emu = run = None
     try:
         emu = subprocess.Popen(emu_cmd, stdout=subprocess.PIPE, stderr=emu_log, text=True)
-        url = link_url(_read_announcement(emu, STARTUP_TIMEOUT_S), spec.baud)
+        url = link_url(read_announcement(emu, STARTUP_TIMEOUT_S), spec.baud)
         run = subprocess.Popen([*run_cmd, "--link", url], stdout=subprocess.DEVNULL, stderr=run_log)
         deadline = time.monotonic() + spec.timeout_s
         while run.poll() is None:
@@ -161,10 +161,10 @@ def _run_pair(spec: HilSpec, emu_cmd, run_cmd, emu_log, run_log) -> tuple[int | 
             if time.monotonic() > deadline:
                 raise EchodriveError(f"the HIL run did not finish within {spec.timeout_s:.0f} s")
             time.sleep(0.02)
-        return _stop(run), _stop(emu)
+        return stop_process(run), stop_process(emu)
     finally:
-        _stop(run)
-        _stop(emu)
+        stop_process(run)
+        stop_process(emu)
         if emu is not None and emu.stdout is not None:
             emu.stdout.close()
 

@@ -8,7 +8,7 @@ import subprocess
 import sys
 import time
 
-from echodrive.hil import STARTUP_TIMEOUT_S, _read_announcement, _stop, link_url
+from echodrive.hil import STARTUP_TIMEOUT_S, link_url, read_announcement, stop_process
 
 DEVICE_WATCHDOG_S = 0.25  # [s] issue: motors stop within 250 ms of the last valid command
 CHECK_SLACK_S = 0.05  # [s] the device checks its watchdog once per 10 ms tick; shared cores
@@ -23,7 +23,7 @@ def test_sigkill_runtime_device_watchdog_stops_motors(onnx_model, tmp_path, need
     )  # fmt: skip
     run = None
     try:
-        url = link_url(_read_announcement(emu, STARTUP_TIMEOUT_S), 115200)
+        url = link_url(read_announcement(emu, STARTUP_TIMEOUT_S), 115200)
         run = subprocess.Popen(
             [sys.executable, "-m", "echodrive", "run", "--model", str(onnx_model), "--link", url],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -33,10 +33,10 @@ def test_sigkill_runtime_device_watchdog_stops_motors(onnx_model, tmp_path, need
         run.send_signal(signal.SIGKILL)
         run.wait(timeout=10)
         time.sleep(1.0)
-        assert _stop(emu) == 0
+        assert stop_process(emu) == 0
     finally:
-        _stop(run)
-        _stop(emu)
+        stop_process(run)
+        stop_process(emu)
         emu.stdout.close()
     s = json.loads(summary.read_text())
     assert s["frames"]["commands_applied"] > 5  # it really was driving
