@@ -75,7 +75,9 @@ def sensor_problem(ranges_mm: Sequence[int], status: Sequence[int]) -> str | Non
     """What breaks the sensor-value rules of docs/protocol.md, or None.
 
     A range is MIN_RANGE_MM..MAX_RANGE_MM or NO_ECHO_MM; a status byte holds
-    only SensorStatus bits; the NO_ECHO bit comes with NO_ECHO_MM.
+    only SensorStatus bits; NO_ECHO_MM and the NO_ECHO bit come together, each
+    requires the other (one rule on serial and CAN: a device that reports "no
+    echo" sends both, so either alone means a broken sender).
     """
     if not _RANGE_OK.issuperset(ranges_mm):
         i, v = next((i, v) for i, v in enumerate(ranges_mm) if v not in _RANGE_OK)
@@ -86,11 +88,17 @@ def sensor_problem(ranges_mm: Sequence[int], status: Sequence[int]) -> str | Non
     if not _STATUS_OK.issuperset(status):
         i, v = next((i, v) for i, v in enumerate(status) if v not in _STATUS_OK)
         return f"status[{i}]=0x{v:02X} has bits outside SensorStatus (mask 0x{STATUS_MASK:02X})"
-    if not _HAS_NO_ECHO_BIT.isdisjoint(status):
+    if NO_ECHO_MM in ranges_mm or not _HAS_NO_ECHO_BIT.isdisjoint(status):
         for i, s in enumerate(status):
-            if s & NO_ECHO_BIT and ranges_mm[i] != NO_ECHO_MM:
+            no_echo_bit, no_echo_value = bool(s & NO_ECHO_BIT), ranges_mm[i] == NO_ECHO_MM
+            if no_echo_bit and not no_echo_value:
                 return (
                     f"status[{i}] says NO_ECHO but ranges_mm[{i}]={ranges_mm[i]}, not {NO_ECHO_MM}"
+                )
+            if no_echo_value and not no_echo_bit:
+                return (
+                    f"ranges_mm[{i}]={NO_ECHO_MM} (no echo) but status[{i}]=0x{s:02X} "
+                    "lacks the NO_ECHO bit"
                 )
     return None
 

@@ -147,10 +147,9 @@ def test_every_message_round_trips_including_extremes(message, sender):
 @st.composite
 def sensor_frames(draw) -> SensorFrame:
     status = draw(st.lists(st.integers(0, 15), min_size=7, max_size=7))
+    # NO_ECHO_MM exactly where the NO_ECHO bit is set: the rule of fields.py.
     ranges = [
-        NO_ECHO_MM
-        if s & SensorStatus.NO_ECHO
-        else draw(st.one_of(st.integers(MIN_RANGE_MM, MAX_RANGE_MM), st.just(NO_ECHO_MM)))
+        NO_ECHO_MM if s & SensorStatus.NO_ECHO else draw(st.integers(MIN_RANGE_MM, MAX_RANGE_MM))
         for s in status
     ]
     return SensorFrame(

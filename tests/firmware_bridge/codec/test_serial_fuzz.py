@@ -33,9 +33,8 @@ def sensor_frames(draw: st.DrawFn) -> SensorFrame:
     for _ in range(7):
         no_echo = draw(st.booleans())
         ranges.append(NO_ECHO_MM if no_echo else draw(st.integers(MIN_RANGE_MM, MAX_RANGE_MM)))
-        status.append(
-            draw(st.integers(0, 0x0F)) & ~0x01 | (0x01 if no_echo and draw(st.booleans()) else 0)
-        )
+        # The NO_ECHO bit exactly with NO_ECHO_MM (fields.py), other bits at random.
+        status.append(draw(st.integers(0, 0x0F)) & ~0x01 | (0x01 if no_echo else 0))
     return SensorFrame(tuple(ranges), tuple(status), draw(u32), draw(u8))
 
 
