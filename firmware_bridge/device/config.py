@@ -19,12 +19,14 @@ __all__ = [
     "CLI_LINK_KINDS",
     "DEFAULT_MAX_STEPS",
     "DEFAULT_SCENARIO",
+    "DEVICES",
     "FIRMWARE_VERSION",
     "REPLY_TIMEOUT_S",
     "STATUS_EVERY_FRAMES",
     "STATUS_PERIOD_S",
     "WATCHDOG_FRAMES",
     "WATCHDOG_TIMEOUT_S",
+    "Device",
     "EmulatorConfig",
     "Mode",
 ]
@@ -44,6 +46,17 @@ MAX_TIMEOUT_S = 60.0  # [s] longest watchdog or reply timeout accepted
 CLI_LINK_KINDS: dict[str, LinkKind] = {"serial": LinkKind.SERIAL, "can": LinkKind.CAN_SLCAN}
 
 
+class Device(enum.Enum):
+    """What plays the microcontroller: the Python emulator, or the real firmware on simavr."""
+
+    EMULATOR = "emulator"
+    FIRMWARE = "firmware"
+
+
+#: The ``--device`` choices of ``echodrive emulate`` and ``echodrive hil``.
+DEVICES = tuple(d.value for d in Device)
+
+
 class Mode(enum.Enum):
     """How the device paces the world (see the emulator's module docstring)."""
 
@@ -56,12 +69,14 @@ class EmulatorConfig:
     """Settings of one emulator run (the CLI flags of ``echodrive emulate``)."""
 
     link_kind: LinkKind = LinkKind.SERIAL
+    device: Device = Device.EMULATOR
     port: str | None = None  # pty link path to create, existing port, or virtual channel name
     mode: Mode = Mode.LOCKSTEP
     seed: int = 0  # episode i uses seed + i
     faults: FaultSpec = field(default_factory=FaultSpec)
     scenario: str = DEFAULT_SCENARIO
     episodes: int | None = None  # stop after this many episodes; None: run until stopped
+    steps: int | None = None  # lockstep: world steps in all, then wait for the host to leave
     max_steps: int = DEFAULT_MAX_STEPS  # per episode
     baud: int = DEFAULT_BAUD  # [bit/s] serial rate (pacing in realtime)
     watchdog_frames: int = WATCHDOG_FRAMES
@@ -74,6 +89,7 @@ class EmulatorConfig:
     def __post_init__(self) -> None:
         checks = (
             ("episodes", self.episodes is None or self.episodes >= 1, ">= 1"),
+            ("steps", self.steps is None or self.steps >= 1, ">= 1"),
             ("max_steps", self.max_steps >= 1, ">= 1"),
             ("baud", MIN_BAUD <= self.baud <= MAX_BAUD, f"in {MIN_BAUD}..{MAX_BAUD}"),
             ("watchdog_frames", self.watchdog_frames >= 1, ">= 1"),
@@ -94,6 +110,10 @@ class EmulatorConfig:
         for name, ok, allowed in checks:
             if not ok:
                 raise ConfigError(f"emulator: {name}={getattr(self, name)!r} must be {allowed}")
+        if self.device is Device.FIRMWARE:
+            self._check_firmware()
+        if self.steps is not None and self.mode is not Mode.LOCKSTEP:
+            raise ConfigError("emulator: a step budget (steps) needs lockstep mode")
         if self.link_kind is LinkKind.CAN_SOCKETCAN:
             raise ConfigError(
                 "emulator: it speaks serial, can-slcan or can-virtual, not can-socketcan"
@@ -104,3 +124,14 @@ class EmulatorConfig:
             raise ConfigError("fault spec: disconnect_at needs a pty link, not can-virtual")
         if self.faults.rx_bytes_faulty and self.link_kind is not LinkKind.SERIAL:
             raise ConfigError("fault spec: rxdrop/rxflip act on serial bytes; not for CAN links")
+
+    def _check_firmware(self) -> None:
+        """What the firmware on simavr cannot do: it speaks serial, with no injected faults."""
+        if self.link_kind is not LinkKind.SERIAL:
+            raise ConfigError(
+                f"device firmware: it speaks serial (a UART), not {self.link_kind.value}"
+            )
+        if self.faults.to_string():
+            raise ConfigError("device firmware: fault injection is an emulator feature (--faults)")
+        if self.render:
+            raise ConfigError("device firmware: --render is an emulator feature")

@@ -8,11 +8,18 @@ stops the motors by itself when commands stop coming (device watchdog).
   device waits up to ``reply_timeout_s`` for the MOTOR_COMMAND answering k;
   only then does the world step. A miss re-sends a fresh frame of the same
   world state with the next seq; ``watchdog_frames`` misses in a row stop
-  the motors. Deterministic for a seed, as fast as the link allows.
+  the motors. Deterministic for a seed, as fast as the link allows. With a
+  step budget (``steps``) the device sends no sweep after the last step and
+  waits for the host to close the port, obeying its exit STOP.
 - ``realtime``: the world steps every ``CONTROL_PERIOD_S`` on the wall clock,
   one HC-SR04 sweep per period (:data:`~.plant.FIRING_GROUPS`), wire time paced at
   the baud rate, and the watchdog stops the motors 250 ms after the last
   valid command.
+
+Which commands are obeyed is the protocol's rule (:mod:`.commands`): STOP
+always, other actions only when they answer a current frame and do not
+repeat the previous command's seq. The world's kernels are compiled before
+the port is opened, so the device can serve from the moment it announces.
 
 Episode ``i`` resets the world with seed ``seed + i``, the rule of
 ``echodrive evaluate --seeds``, so without faults a lockstep run reproduces
@@ -25,15 +32,15 @@ import logging
 import threading
 import time
 
-import numpy as np
-
 from echodrive.firmware_bridge.device.announce import Announcement
+from echodrive.firmware_bridge.device.commands import MAX_ANSWER_AGE, CommandFilter, Verdict
 from echodrive.firmware_bridge.device.config import FIRMWARE_VERSION, EmulatorConfig, Mode
 from echodrive.firmware_bridge.device.faults import FaultInjector
-from echodrive.firmware_bridge.device.plant import DriveModel, sweep_from_obs
-from echodrive.firmware_bridge.device.report import EpisodeRecord, FrameCounts, summary_of
+from echodrive.firmware_bridge.device.plant import sweep_from_obs
+from echodrive.firmware_bridge.device.report import FrameCounts, summary_of
 from echodrive.firmware_bridge.device.transport import DeviceTransport, make_transport
 from echodrive.firmware_bridge.device.watchdog import MotorWatchdog
+from echodrive.firmware_bridge.device.world import DeviceWorld
 from echodrive.firmware_bridge.fields import SEQ_MODULO, U16_MAX, U32_MAX
 from echodrive.firmware_bridge.messages import (
     DeviceStatus,
@@ -43,11 +50,13 @@ from echodrive.firmware_bridge.messages import (
     SensorFrame,
     WatchdogState,
 )
-from echodrive.layout import NUM_SENSORS
-from echodrive.sim import CONTROL_PERIOD_S, UrbanEnv
-from echodrive.sim.outcomes import outcome_of
+from echodrive.sim import CONTROL_PERIOD_S
 
-__all__ = ["DeviceEmulator"]
+__all__ = ["LINGER_S", "DeviceEmulator"]
+
+#: [s] budget spent, a host still there this long has not finished its cycles;
+#: the runtime closes the port within milliseconds of its last one.
+LINGER_S = 1.0
 
 log = logging.getLogger(__name__)
 
@@ -67,20 +76,16 @@ class DeviceEmulator:
     def __init__(self, config: EmulatorConfig, transport: DeviceTransport | None = None) -> None:
         self.config = config
         self.injector = FaultInjector(config.faults, config.seed)
-        self.env = UrbanEnv(
-            config.scenario,
-            max_steps=config.max_steps,
-            render_mode="human" if config.render else None,
-        )
-        self.drive = DriveModel.calibrated(self.env.twist)
+        self.world = DeviceWorld(config, "human" if config.render else None)
+        self.drive = self.world.drive
         self.transport = transport or make_transport(config, self.injector)
         self.watchdog = MotorWatchdog()
-        self.episodes: list[EpisodeRecord] = []
-        self._lock = threading.Lock()
+        lockstep = config.mode is Mode.LOCKSTEP
+        self.commands = CommandFilter(0 if lockstep else MAX_ANSWER_AGE)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
-        self.finished = threading.Event()  # set when the episode budget is spent
+        self.finished = self.world.finished  # set when the episode or step budget is spent
         self._duty = (0, 0)  # (left, right) [permille] the motors run at
         self._sensor_seq = 0  # seq of the next SENSOR_RANGES
         self._status_seq = 0  # seq of the next DEVICE_STATUS
@@ -89,13 +94,10 @@ class DeviceEmulator:
         self._t0 = time.monotonic()
         self._down_until: float | None = None  # [monotonic s] port returns then
         self._stall_done = self._disconnect_done = False
-        self._obs = np.zeros(NUM_SENSORS, dtype=np.float32)
-        self._episode_seed = config.seed
         self._next_sweep_s: float | None = None  # [monotonic s] realtime schedule
         self._next_status_s = 0.0  # [monotonic s]
         self._greeted = 0  # host arrivals already greeted with a DEVICE_STATUS
         self._closed = False
-        self._begin_episode()
 
     # -- identity ----------------------------------------------------------------
 
@@ -145,7 +147,7 @@ class DeviceEmulator:
         self._closed = True
         self._stop.set()
         self.transport.close()
-        self.env.close()
+        self.world.close()
 
     def __enter__(self) -> DeviceEmulator:
         return self
@@ -161,37 +163,39 @@ class DeviceEmulator:
         log.info("device emulator: %s, %s mode, seed %d", self.announcement, self.config.mode.value,
                  self.config.seed)  # fmt: skip
         self._send_status()
-        while not (stop.is_set() or self._stop.is_set() or self.finished.is_set()):
-            self._timed_faults(stop)
-            self._greet_new_host()
-            loop(stop)
+        while True:
+            while not (stop.is_set() or self._stop.is_set() or self.finished.is_set()):
+                self._timed_faults(stop)
+                self._greet_new_host()
+                loop(stop)
+            if not self.world.steps_spent or self._linger(stop):
+                break
+            # The host is still there: its watchdog's STOPs, answering the
+            # pending frame, stepped the world for cycles it never counted.
+            log.info("step budget spent but the host stays: serving on past it")
+            self.counts.served_past_budget = True
+            self.world.drop_step_budget()
         self.transport.flush(timeout_s=0.5)
         return self.summary()
 
+    def _linger(self, stop: threading.Event) -> bool:
+        """Step budget spent: no more sweeps; obey the host (its exit STOP) until it
+        leaves, True; False if it is still there after LINGER_S."""
+        deadline = time.monotonic() + LINGER_S
+        while not (stop.is_set() or self._stop.is_set()):
+            for command in self._handle(self.transport.poll(0.05)):
+                self._obey(command, time.monotonic())
+            if not (self.transport.connected and self.transport.host_present()):
+                return True
+            if time.monotonic() > deadline:
+                return False
+        return True
+
     # -- world --------------------------------------------------------------------------
 
-    def _begin_episode(self) -> None:
-        self._episode_seed = self.config.seed + len(self.episodes)
-        self._obs, _ = self.env.reset(seed=self._episode_seed)
-
     def _step_world(self) -> None:
-        v, omega = self.drive.twist(*self._duty)
-        obs, _, terminated, truncated, info = self.env.step_twist(v, omega)
-        self._obs = obs
-        self.counts.world_steps += 1
-        if terminated or truncated:
-            record = EpisodeRecord(
-                seed=self._episode_seed,
-                outcome=outcome_of(info["collision"] if terminated else None),
-                steps=info["step"],
-                distance_m=info["distance_m"],
-            )
-            with self._lock:
-                self.episodes.append(record)
-            if self.config.episodes is not None and len(self.episodes) >= self.config.episodes:
-                self.finished.set()
-                return
-            self._begin_episode()
+        self.world.step(*self._duty)
+        self.counts.world_steps = self.world.steps
 
     # -- the wire ------------------------------------------------------------------------
 
@@ -213,10 +217,10 @@ class DeviceEmulator:
             # is exactly what the counters say.
             self.transport.messages_dropped_no_host += 1
             return None
-        ranges, status, clamped = sweep_from_obs(self._obs)
+        ranges, status, clamped = sweep_from_obs(self.world.obs)
         if clamped:
             if not self.counts.readings_clamped:
-                log.warning("world reading outside the HC-SR04 model: %s (clamped)", self._obs)
+                log.warning("world reading outside the HC-SR04 model: %s (clamped)", self.world.obs)
             self.counts.readings_clamped += clamped
         if self.injector.spec.sensors_faulty:
             sent = self.counts.sensor_frames_sent
@@ -226,6 +230,7 @@ class DeviceEmulator:
         if not self.transport.send(frame):
             return None
         self._sensor_seq = (seq + 1) % SEQ_MODULO
+        self.commands.sent(seq)
         self.counts.sensor_frames_sent += 1
         lockstep = self.config.mode is Mode.LOCKSTEP
         if lockstep and self.counts.sensor_frames_sent % self.config.status_every_frames == 0:
@@ -271,11 +276,20 @@ class DeviceEmulator:
                 self.counts.unexpected_messages += 1
         return commands
 
-    def _apply(self, command: MotorCommand, now: float) -> None:
-        self._duty = (command.left_permille, command.right_permille)
+    def _obey(self, command: MotorCommand, now: float) -> bool:
+        """Apply ``command`` if the protocol's rule says so (counting it either way)."""
+        verdict = self.commands.judge(command)
+        if verdict is Verdict.STALE:
+            self.counts.stale_commands += 1
+            return False
+        if verdict is Verdict.REPEAT:
+            self.counts.repeated_commands += 1
+            return False
+        self._duty = CommandFilter.duty(command)
         self.counts.commands_applied += 1
         if self.watchdog.feed(now):
             self._send_status()  # tell the host the watchdog is armed again
+        return True
 
     def _trip(self) -> None:
         self._duty = (0, 0)
@@ -292,14 +306,20 @@ class DeviceEmulator:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
+            answered = False
             for command in self._handle(self.transport.poll(remaining)):
-                if seq is not None and command.answers_seq == seq:
-                    self._apply(command, time.monotonic())
+                # A STOP out of turn (the host's watchdog or exit) is obeyed but
+                # is no answer: only the answer to the pending frame steps the world.
+                # Commands read after the answer in the same batch are obeyed too
+                # (the exit STOP often arrives with the last answer).
+                applied = self._obey(command, time.monotonic())
+                if applied and command.answers_seq == seq and not answered:
                     self._step_world()
-                    return
-                self.counts.stale_commands += 1
-        # No answer in time (or no host to ask): the watchdog counts it either way.
-        if seq is not None:
+                    answered = True
+            if answered:
+                return
+        # No answer in time (or no host to ask, or it left): the watchdog counts it either way.
+        if seq is not None and self.transport.connected and self.transport.host_present():
             self.counts.lost_exchanges += 1
         else:
             self.counts.exchanges_without_host += 1
@@ -339,7 +359,7 @@ class DeviceEmulator:
                 wait, self.watchdog.last_command_s + cfg.watchdog_timeout_s - time.monotonic()
             )
         for command in self._handle(self.transport.poll(max(0.0, min(wait, 0.05)))):
-            self._apply(command, time.monotonic())
+            self._obey(command, time.monotonic())
 
     # -- timed faults ---------------------------------------------------------------------
 
@@ -371,6 +391,4 @@ class DeviceEmulator:
 
     def summary(self) -> dict:
         """Everything the run did, JSON-ready (the ``--summary`` file)."""
-        with self._lock:
-            episodes = list(self.episodes)
-        return summary_of(self, episodes, self._elapsed())
+        return summary_of(self, self.world.episodes, self._elapsed())

@@ -24,6 +24,7 @@ __all__ = [
     "SLOT_S",
     "DriveModel",
     "sweep_from_obs",
+    "warm_up_world",
 ]
 
 #: HC-SR04 firing schedule (realtime): three slots per sweep; each slot fires
@@ -117,3 +118,22 @@ def sweep_from_obs(obs: np.ndarray) -> tuple[list[int], list[int], int]:
             ranges.append(NO_ECHO_MM)
             status.append(_NO_ECHO_TIMEOUT)
     return ranges, status, clamped
+
+
+def warm_up_world(scenario: str, seed: int, drive: DriveModel) -> None:
+    """Run a throw-away world for two steps, so its numba kernels are compiled.
+
+    numba compiles on first use; on a fresh install that takes seconds. A
+    device does this before it announces its port, so a host that was told
+    the port never waits on a compiler. A separate world keeps the device's
+    own episodes untouched.
+    """
+    from echodrive.sim import UrbanEnv
+
+    probe = UrbanEnv(scenario, max_steps=2)
+    try:
+        probe.reset(seed=seed)
+        probe.step_twist(*drive.twist(*DEFAULT_DUTY_PERMILLE[Action.FORWARD]))
+        probe.step_twist(*drive.twist(*DEFAULT_DUTY_PERMILLE[Action.LEFT]))
+    finally:
+        probe.close()

@@ -15,7 +15,10 @@ from echodrive.errors import EchodriveError
 
 __all__ = ["STARTUP_TIMEOUT_S", "read_announcement", "stop_process"]
 
-STARTUP_TIMEOUT_S = 60.0  # [s] emulator import + pty + announcement (numba cache may compile)
+#: [s] start to announcement. A device compiles its world before it announces;
+#: with a cold numba cache that took 250 s on 2 shared cores at load 8 (7 s on
+#: a quiet machine), so this only bounds a device that hangs.
+STARTUP_TIMEOUT_S = 600.0
 STOP_TIMEOUT_S = 10.0  # [s] wait after SIGTERM before SIGKILL
 
 

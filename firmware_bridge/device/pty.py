@@ -4,21 +4,71 @@ A pty transport announces a *stable path*: a symlink (like udev's
 ``/dev/serial/by-id`` links) that points at the current ``/dev/pts/N``. A
 simulated disconnect removes the link and closes the pty; the return makes a
 new pty and points the same link at it, so the host reopens the same path.
+
+The device tells "a host has the port open" from its master: reads fail with
+EIO while nobody holds the slave. On Linux that is so only after the slave
+was opened once: the master of a slave that was never opened reads EAGAIN,
+exactly as with a host that has it open and sent nothing, so a device would
+take a port nobody opened yet for a host and talk into the void.
+:func:`open_pty` therefore opens the slave once itself (:func:`prime`) before
+anyone is told the path.
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import os
 import select
 import stat
+import struct
 import tempfile
+import termios
 import tty
 from pathlib import Path
 
 from echodrive.errors import ConfigError, LinkError
 
-__all__ = ["StablePty", "is_char_device", "open_existing", "readable"]
+__all__ = [
+    "StablePty",
+    "is_char_device",
+    "open_existing",
+    "open_pty",
+    "prime",
+    "readable",
+    "slave_name",
+]
+
+_TIOCGPTN = getattr(termios, "TIOCGPTN", 0x80045430)  # Linux: the pty's number
+_TIOCSPTLCK = getattr(termios, "TIOCSPTLCK", 0x40045431)  # Linux: (un)lock the slave
+
+
+def slave_name(master: int) -> str:
+    """The ``/dev/pts/N`` of a pty master."""
+    (number,) = struct.unpack("I", fcntl.ioctl(master, _TIOCGPTN, b"\0" * 4))
+    return f"/dev/pts/{number}"
+
+
+def prime(master: int) -> None:
+    """Open the slave once, raw, and close it: from now on the master reads EIO
+    while no host has the slave open (see the module docstring)."""
+    slave = os.open(slave_name(master), os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    try:
+        tty.setraw(slave)
+    finally:
+        os.close(slave)
+
+
+def open_pty() -> tuple[int, str]:
+    """A new pty, primed: (master fd, non-blocking; the slave's path)."""
+    master = os.open("/dev/ptmx", os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    try:
+        fcntl.ioctl(master, _TIOCSPTLCK, struct.pack("i", 0))  # unlockpt()
+        prime(master)
+        return master, slave_name(master)
+    except OSError:
+        os.close(master)
+        raise
 
 
 class StablePty:
@@ -49,11 +99,7 @@ class StablePty:
         self.open()
 
     def open(self) -> None:
-        master, slave = os.openpty()
-        tty.setraw(slave)
-        name = os.ttyname(slave)
-        os.close(slave)
-        os.set_blocking(master, False)
+        master, name = open_pty()
         self.master = master
         tmp = self.link.with_name(f".{self.link.name}.{os.getpid()}.tmp")
         with contextlib.suppress(FileNotFoundError):

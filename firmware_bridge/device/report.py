@@ -44,8 +44,9 @@ class FrameCounts:
     sensor_frames_sent: int = 0
     status_frames_sent: int = 0
     commands_received: int = 0  # valid MOTOR_COMMANDs
-    commands_applied: int = 0
-    stale_commands: int = 0  # commands answering another frame than the one awaited
+    commands_applied: int = 0  # obeyed by the rule of device/commands.py
+    stale_commands: int = 0  # ignored: a non-STOP answering no current frame
+    repeated_commands: int = 0  # ignored: a non-STOP repeating the last applied seq
     heartbeats_received: int = 0
     unexpected_messages: int = 0  # valid messages a device does not expect
     lost_exchanges: int = 0  # lockstep: frames sent but not answered in time
@@ -54,6 +55,7 @@ class FrameCounts:
     rx_discarded_after_stall: int = 0  # bytes or CAN frames dropped as RX overflow
     sweep_overruns: int = 0  # realtime: sweeps skipped because the loop fell behind
     readings_clamped: int = 0  # world readings outside the HC-SR04 model
+    served_past_budget: bool = False  # the host stayed after the step budget (see emulator.run)
 
 
 def summary_of(emu: DeviceEmulator, episodes: list[EpisodeRecord], elapsed_s: float) -> dict:
