@@ -32,6 +32,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--link-kind", choices=tuple(defaults.CLI_LINK_KINDS), default="serial")
     p.add_argument(
+        "--device",
+        choices=defaults.DEVICES,
+        default=defaults.Device.EMULATOR.value,
+        help="the Python emulator, or the real firmware on simavr (built on first use; "
+        "needs gcc-avr avr-libc simavr libsimavr-dev libelf-dev pkg-config)",
+    )
+    p.add_argument(
+        "--build-dir",
+        default=None,
+        help="--device firmware: build the firmware and harness here "
+        "(default: a cache folder under ~/.cache/echodrive/firmware)",
+    )
+    p.add_argument(
         "--port",
         default=None,
         help="path of the stable link to create (default: a new temp folder), "
@@ -49,6 +62,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--render", action="store_true", help="draw the world with pygame")
     p.add_argument("--scenario", default=defaults.DEFAULT_SCENARIO)
     p.add_argument("--episodes", type=int, default=None, help="exit 0 after K episodes")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="lockstep: serve N control periods in all, then no more sweeps; exit 0 once "
+        "the host has closed the port",
+    )
     p.add_argument(
         "--max-steps",
         type=int,
@@ -84,16 +104,20 @@ def _config_from_args(args: argparse.Namespace):
         raise ConfigError(f"--summary {args.summary}: folder does not exist")
     if args.episodes is not None and args.episodes < 1:
         raise ConfigError(f"--episodes {args.episodes}: must be >= 1")
+    if args.steps is not None and (args.steps < 1 or args.mode != defaults.Mode.LOCKSTEP.value):
+        raise ConfigError(f"--steps {args.steps}: must be >= 1, with --mode lockstep")
     if args.reply_timeout_ms <= 0:
         raise ConfigError(f"--reply-timeout-ms {args.reply_timeout_ms}: must be > 0")
     return defaults.EmulatorConfig(
         link_kind=defaults.CLI_LINK_KINDS[args.link_kind],
+        device=defaults.Device(args.device),
         port=args.port,
         mode=defaults.Mode(args.mode),
         seed=args.seed,
         faults=parse_fault_spec(args.faults),
         scenario=args.scenario,
         episodes=args.episodes,
+        steps=args.steps,
         max_steps=args.max_steps,
         baud=args.baud,
         watchdog_frames=args.watchdog_frames,
@@ -102,13 +126,24 @@ def _config_from_args(args: argparse.Namespace):
     )
 
 
+def _device(config, build_dir: str | None):
+    """The device the config names, ready to serve (its port exists, its world is compiled)."""
+    if config.device is defaults.Device.FIRMWARE:
+        from echodrive.firmware_bridge.device.fil_build import build
+        from echodrive.firmware_bridge.device.fil_world import FirmwareDevice
+
+        return FirmwareDevice(config, build(Path(build_dir) if build_dir else None))
+    from echodrive.firmware_bridge.device.emulator import DeviceEmulator
+
+    return DeviceEmulator(config)
+
+
 def run_emulate(args: argparse.Namespace) -> int:
     """Open the port, announce it, serve until SIGTERM/SIGINT or the episode budget; exit 0."""
     # pygame greets on stdout when imported; the first stdout line is the port.
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
     config = _config_from_args(args)
     from echodrive.errors import ConfigError
-    from echodrive.firmware_bridge.device.emulator import DeviceEmulator
 
     if config.render:
         try:
@@ -122,7 +157,7 @@ def run_emulate(args: argparse.Namespace) -> int:
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
-        with DeviceEmulator(config) as emu:
+        with _device(config, args.build_dir) as emu:
             print(emu.announcement, flush=True)
             try:
                 emu.run(stop)

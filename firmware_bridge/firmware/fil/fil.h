@@ -2,7 +2,7 @@
  * Firmware-in-the-loop harness: the echodrive firmware ELF on simavr's
  * ATmega328P, its UART on a pty for the car computer, seven simulated
  * HC-SR04s and a meter on the motor pins, driven by a world process over
- * stdin/stdout (protocol in ../README.md, "Firmware in the loop").
+ * stdin/stdout (the records are in docs/firmware.md, "Firmware in the loop").
  */
 #ifndef ECHODRIVE_FIL_H
 #define ECHODRIVE_FIL_H
@@ -23,6 +23,10 @@
  * 38 ms timeout pulse), or no sensor answers at all (no echo pulse). */
 #define FIL_RANGE_NO_ECHO 0xFFFFu
 #define FIL_RANGE_ABSENT 0xFFFEu
+/* A host that just opened the pty hears the device this long later, wall
+ * clock: pyserial flushes its input right after opening, which would eat
+ * bytes written in between (the emulator waits as long, HOST_SETTLE_S). */
+#define FIL_HOST_SETTLE_MS 50
 
 /* Seven HC-SR04s answering the firmware's trigger lines. */
 struct fil_sonar {
@@ -36,15 +40,12 @@ struct fil_sonar {
 };
 
 /* Duty and direction read back from one motor channel's PWM and DIR pins. */
-#define FIL_METER_WINDOW 8 /* PWM cycles averaged for a period's duty */
 struct fil_meter {
-    avr_cycle_count_t last_edge, last_rise, last_fall, seg_start;
-    avr_cycle_count_t window_high[FIL_METER_WINDOW], window_len[FIL_METER_WINDOW];
-    uint8_t window_i, window_n;
+    avr_cycle_count_t last_edge, prev_rise, last_rise, last_fall, seg_start;
     uint8_t level, reverse, have_cycle;
-    double duty;     /* [permille] 0..1000, of the last complete PWM cycles */
+    double duty;       /* [permille] 0..1000, of the last PWM cycle or constant level */
     double last_cycle; /* [permille] duty of the last complete cycle */
-    double integral; /* [cycles] signed high time since the period started */
+    double integral;   /* [cycles] signed high time since the period started */
 };
 
 /* The pty that stands for the USB serial port, and the bytes crossing it. */
@@ -53,16 +54,20 @@ struct fil_link {
     char path[256];      /* what the announcement names */
     char symlink[256];   /* --link PATH, removed at exit; empty if none */
     int host;            /* a host has the pty open */
+    long settled_ms;     /* [wall ms] it hears the device from then on */
+    int joined;          /* forwarding: the host gets the device's bytes from a frame start on */
     int xon;             /* the AVR UART's input FIFO has room */
     avr_irq_t *uart_in;
     uint8_t rxq[8192];   /* host -> AVR, not yet in the UART */
     size_t rxq_head, rxq_len;
     uint8_t txq[8192];   /* AVR -> host, not yet written to the pty */
     size_t txq_len;
-    uint8_t frame[ED_MAX_ENCODED_BYTES]; /* AVR frame being watched */
-    uint8_t frame_len, frame_over;
-    int sensor_frame_sent; /* a SENSOR_RANGES frame just ended */
-    avr_irq_t *dtr;
+    /* The AVR's frame being sent, watched to report it (F records). */
+    uint8_t frame[ED_MAX_ENCODED_BYTES];
+    uint8_t frame_len, frame_over, frame_heard;
+    int sensor_frame_sent; /* a SENSOR_RANGES frame a host heard just ended */
+    uint8_t last_sensor_seq;
+    struct ed_decoder host_rx; /* the host's bytes, judged as the firmware will (C, X records) */
 };
 
 struct fil {
@@ -83,17 +88,28 @@ void fil_meter_period(struct fil *f, avr_cycle_count_t now, double now_permille[
                       double mean_permille[2]);
 
 /* fil_link.c */
+long fil_now_ms(void);
 int fil_link_open(struct fil *f, const char *symlink_path);
 void fil_link_attach(struct fil *f);
 void fil_link_reset(struct fil *f);
-/* Read what the host sent (queued for the UART); updates presence and DTR.
+/* Read what the host sent (queued for the UART); updates presence.
  * Returns 1 if a 0x00 (a frame end) was among the bytes read. */
 int fil_link_poll(struct fil *f);
+/* 1 while a host has the pty open and has settled: it hears the device. */
+int fil_link_hears(struct fil *f);
 void fil_link_push(struct fil *f);
 void fil_link_flush(struct fil *f);
 /* Read the host's bytes, waiting up to timeout_ms of wall time (0: not at
- * all) until they hold the end of a frame. */
-void fil_link_wait_frame(struct fil *f, int timeout_ms);
+ * all) until they hold the end of a frame. Returns 1 if they do. */
+int fil_link_wait_frame(struct fil *f, int timeout_ms);
+/* Wait up to timeout_ms of wall time until a host hears (present 1) or
+ * until none has the pty open (present 0); returns whether that came. */
+int fil_link_wait_host(struct fil *f, int present, int timeout_ms);
 void fil_link_close(struct fil *f);
+
+/* fil_wire.c: what crosses the UART, as records. */
+void fil_wire_from_avr(struct fil *f, uint8_t byte);
+void fil_wire_to_avr(struct fil *f, uint8_t byte);
+void fil_wire_presence(struct fil *f, int hears);
 
 #endif

@@ -2,10 +2,13 @@
  * The harness's serial port: a pty whose slave the car computer opens as
  * it would the board's USB serial port, bridged to the AVR's UART0.
  *
- * The harness keeps no slave descriptor open, so reads on the master fail
- * with EIO exactly while no host has the port open; that is the host's DTR
- * line, and the harness drives the firmware's DTR# pin from it (low =
- * present), as a USB-serial bridge would.
+ * A USB-serial bridge passes the board's bytes only while the port is
+ * open and drops the rest; so does the harness. Presence comes from the
+ * master: reads fail with EIO while nobody has the slave open. On Linux
+ * that holds only once the slave has been opened and closed: the master of
+ * a slave never opened reads EAGAIN, as with a host there. So the harness
+ * opens the slave once itself (to make it raw) and closes it before it
+ * announces the port; from then on EAGAIN means a host.
  */
 #define _GNU_SOURCE
 #include <errno.h>
@@ -18,25 +21,17 @@
 #include <time.h>
 #include <unistd.h>
 
-#include <avr_ioport.h>
 #include <avr_uart.h>
 #include <sim_io.h>
 #include <sim_irq.h>
 
 #include "fil.h"
 
-/* Data-space address of a port's PIN register (ATmega328P "Register Summary"). */
-#define PIN_ADDR(pin) (0x23 + 3 * ED_PIN_PORT(pin))
-
-static void set_dtr(struct fil *f, int present)
+long fil_now_ms(void)
 {
-    uint8_t level = present ? 0 : 1; /* DTR# is active low */
-    uint8_t bit = (uint8_t)(1u << ED_PIN_BIT(ED_PIN_HOST_DTR));
-    avr_ioport_external_t ext = {
-        .name = ED_PIN_PORT_LETTER(ED_PIN_HOST_DTR), .mask = bit, .value = level ? bit : 0};
-    /* An external driver: the port's internal pull-up must not override it. */
-    avr_ioctl(f->avr, AVR_IOCTL_IOPORT_SET_EXTERNAL(ext.name), &ext);
-    avr_raise_irq(f->link.dtr, level);
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return ts.tv_sec * 1000L + ts.tv_nsec / 1000000L;
 }
 
 static void uart_out(avr_irq_t *irq, uint32_t value, void *param)
@@ -45,23 +40,13 @@ static void uart_out(avr_irq_t *irq, uint32_t value, void *param)
     struct fil_link *l = &f->link;
     uint8_t b = (uint8_t)value;
     (void)irq;
-    if (l->host && l->txq_len < sizeof l->txq)
+    /* A host joins the stream at a frame boundary: with the first byte of a
+     * frame, or with the delimiter that ends the frame it came in on. */
+    if (!l->joined && (b == 0 || (l->frame_len == 0 && !l->frame_over)) && fil_link_hears(f))
+        l->joined = 1;
+    if (l->joined && l->txq_len < sizeof l->txq)
         l->txq[l->txq_len++] = b;
-    if (b != 0) {
-        if (l->frame_len < sizeof l->frame)
-            l->frame[l->frame_len++] = b;
-        else
-            l->frame_over = 1;
-        return;
-    }
-    if (l->frame_len && !l->frame_over) {
-        struct ed_message m;
-        uint8_t scratch[ED_MAX_ENCODED_BYTES];
-        if (ed_parse(l->frame, l->frame_len, scratch, &m) == ED_OK && m.type == ED_SENSOR_RANGES)
-            l->sensor_frame_sent = 1;
-    }
-    l->frame_len = 0;
-    l->frame_over = 0;
+    fil_wire_from_avr(f, b);
 }
 
 void fil_link_push(struct fil *f)
@@ -70,6 +55,7 @@ void fil_link_push(struct fil *f)
     while (l->xon && l->rxq_len) {
         uint8_t b = l->rxq[l->rxq_head++];
         l->rxq_len--;
+        fil_wire_to_avr(f, b);
         avr_raise_irq(l->uart_in, b); /* may call uart_xoff() */
     }
     if (!l->rxq_len)
@@ -101,6 +87,7 @@ int fil_link_open(struct fil *f, const char *symlink_path)
     if (master < 0 || grantpt(master) || unlockpt(master))
         return -1;
     const char *name = ptsname(master);
+    /* Opened and closed once: see the file comment. */
     int slave = name ? open(name, O_RDWR | O_NOCTTY) : -1;
     if (slave < 0)
         return -1;
@@ -140,27 +127,21 @@ void fil_link_attach(struct fil *f)
     avr_irq_register_notify(avr_io_getirq(f->avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XOFF),
                             uart_xoff, f);
     l->uart_in = avr_io_getirq(f->avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT);
-    l->dtr = avr_io_getirq(f->avr, AVR_IOCTL_IOPORT_GETIRQ(ED_PIN_PORT_LETTER(ED_PIN_HOST_DTR)),
-                           ED_PIN_BIT(ED_PIN_HOST_DTR));
     l->host = 0;
+    l->joined = 0;
     l->xon = 0; /* until the firmware enables its receiver */
-    set_dtr(f, 0);
+    ed_decoder_init(&l->host_rx);
 }
 
-/* After an AVR reset: bytes in flight are lost, the receiver is off until
- * the firmware enables it again, and the PIN register (cleared by the
- * reset) must show the DTR# level the host still drives. */
+/* After an AVR reset: bytes in flight are lost and the receiver is off
+ * until the firmware enables it again. */
 void fil_link_reset(struct fil *f)
 {
     struct fil_link *l = &f->link;
-    uint8_t bit = (uint8_t)(1u << ED_PIN_BIT(ED_PIN_HOST_DTR));
     l->rxq_len = l->rxq_head = 0;
     l->frame_len = l->frame_over = 0;
     l->xon = 0;
-    if (l->host)
-        f->avr->data[PIN_ADDR(ED_PIN_HOST_DTR)] &= (uint8_t)~bit;
-    else
-        f->avr->data[PIN_ADDR(ED_PIN_HOST_DTR)] |= bit;
+    ed_decoder_reset(&l->host_rx);
 }
 
 static void enqueue(struct fil_link *l, const uint8_t *p, size_t n)
@@ -178,11 +159,16 @@ static void enqueue(struct fil_link *l, const uint8_t *p, size_t n)
     l->rxq_len += n;
 }
 
+int fil_link_hears(struct fil *f)
+{
+    return f->link.host && fil_now_ms() >= f->link.settled_ms;
+}
+
 int fil_link_poll(struct fil *f)
 {
     struct fil_link *l = &f->link;
     uint8_t buf[1024];
-    int present = 0, frame_end = 0;
+    int present = 0, frame_end = 0, heard = fil_link_hears(f);
     for (;;) {
         ssize_t n = read(l->master, buf, sizeof buf);
         if (n > 0) {
@@ -198,10 +184,14 @@ int fil_link_poll(struct fil *f)
     }
     if (present != l->host) {
         l->host = present;
-        if (!present)
-            l->txq_len = 0;
-        set_dtr(f, present);
+        l->joined = 0;
+        if (present)
+            l->settled_ms = fil_now_ms() + FIL_HOST_SETTLE_MS;
+        else
+            l->txq_len = 0; /* a bridge drops what nobody reads; what the host sent still arrives */
     }
+    if (fil_link_hears(f) != heard)
+        fil_wire_presence(f, !heard);
     return frame_end;
 }
 
@@ -225,22 +215,33 @@ void fil_link_flush(struct fil *f)
     l->txq_len -= done;
 }
 
-static long now_ms(void)
+int fil_link_wait_frame(struct fil *f, int timeout_ms)
 {
-    struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
-    return ts.tv_sec * 1000L + ts.tv_nsec / 1000000L;
-}
-
-void fil_link_wait_frame(struct fil *f, int timeout_ms)
-{
-    long deadline = now_ms() + timeout_ms;
-    while (fil_link_poll(f) == 0 && f->link.host) {
-        long left = deadline - now_ms();
-        if (left <= 0)
-            return;
+    long deadline = fil_now_ms() + timeout_ms;
+    for (;;) {
+        if (fil_link_poll(f))
+            return 1;
+        long left = deadline - fil_now_ms();
+        if (!f->link.host || left <= 0)
+            return 0;
         struct pollfd p = {.fd = f->link.master, .events = POLLIN};
         poll(&p, 1, (int)left);
+    }
+}
+
+int fil_link_wait_host(struct fil *f, int present, int timeout_ms)
+{
+    long deadline = fil_now_ms() + timeout_ms;
+    for (;;) {
+        fil_link_poll(f);
+        if (present ? fil_link_hears(f) : !f->link.host)
+            return 1;
+        long left = deadline - fil_now_ms();
+        if (left <= 0)
+            return 0;
+        /* poll() on the master does not report a host arriving: look again in 2 ms. */
+        struct timespec nap = {.tv_sec = 0, .tv_nsec = 2000000L};
+        nanosleep(&nap, NULL);
     }
 }
 

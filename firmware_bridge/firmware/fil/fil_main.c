@@ -5,9 +5,10 @@
  *               [--link PATH] FIRMWARE.elf
  *
  * stdout: the announcement "serial PATH" once the firmware runs, then world
- * records (D per control period, M on motor changes, B on AVR resets);
- * stdin: R records with the seven ranges. Logs go to stderr. The protocol
- * is in ../README.md, "Firmware in the loop".
+ * records (D per control period, M on motor changes, T per trigger, B on
+ * AVR resets, and what crosses the UART: fil_wire.c); stdin: R records with
+ * the seven ranges, W (wait for a host) and Q (wait for it to leave). Logs
+ * go to stderr. The records are in docs/firmware.md, "Firmware in the loop".
  */
 #define _GNU_SOURCE
 #include <errno.h>
@@ -21,6 +22,7 @@
 #include <unistd.h>
 
 #include <avr_extint.h>
+#include <avr_timer.h>
 #include <sim_avr.h>
 #include <sim_cycle_timers.h>
 #include <sim_elf.h>
@@ -85,54 +87,67 @@ static void on_reset(avr_t *avr)
         F.period_done = 1;
 }
 
-/* One R record: "R r0 .. r6 [reply_timeout_ms]"; returns 1, or 0 at EOF. */
-static int parse_world(const char *text, int *reply_timeout_ms)
+/* One world record: R (ranges, with the period's reply timeout), W or Q. */
+struct record {
+    char kind; /* 'R', 'W', 'Q' */
+    int timeout_ms;
+};
+
+static struct record parse_world(const char *text, int reply_timeout_ms)
 {
     unsigned long v[8];
-    int n = sscanf(text, "R %lu %lu %lu %lu %lu %lu %lu %lu", &v[0], &v[1], &v[2], &v[3], &v[4],
-                   &v[5], &v[6], &v[7]);
-    if (n < 7) {
-        fprintf(stderr, "fil: bad world record %s\n", text);
-        exit(2);
+    struct record r = {.kind = text[0], .timeout_ms = reply_timeout_ms};
+    if (r.kind == 'W' || r.kind == 'Q') {
+        if (sscanf(text + 1, "%lu", &v[0]) == 1) {
+            r.timeout_ms = (int)v[0];
+            return r;
+        }
+    } else if (r.kind == 'R') {
+        int n = sscanf(text, "R %lu %lu %lu %lu %lu %lu %lu %lu", &v[0], &v[1], &v[2], &v[3],
+                       &v[4], &v[5], &v[6], &v[7]);
+        if (n >= 7) {
+            for (int i = 0; i < 7; i++)
+                F.sonar.range_mm[i] = v[i] > 0xFFFFu ? 0xFFFFu : (uint16_t)v[i];
+            if (n == 8)
+                r.timeout_ms = (int)v[7];
+            return r;
+        }
     }
-    for (int i = 0; i < 7; i++)
-        F.sonar.range_mm[i] = v[i] > 0xFFFFu ? 0xFFFFu : (uint16_t)v[i];
-    if (n == 8)
-        *reply_timeout_ms = (int)v[7];
-    return 1;
+    fprintf(stderr, "fil: bad world record %s\n", text);
+    exit(2);
 }
 
-/* Read stdin into world records; wait_ms < 0 blocks for one. Returns the
- * number of records applied, or -1 at EOF. */
-static int read_world(int wait_ms, int *reply_timeout_ms)
+/* The next world record; wait_ms < 0 blocks for one. Returns 1 with *out
+ * filled, 0 if none came in time, or -1 at EOF (or on a stop signal). */
+static int read_world(int wait_ms, int reply_timeout_ms, struct record *out)
 {
-    int applied = 0;
     for (;;) {
         char *nl = memchr(line, '\n', line_len);
         if (nl) {
             *nl = '\0';
-            if (line[0] == 'R')
-                applied += parse_world(line, reply_timeout_ms);
+            int blank = line[0] == '\0';
+            if (!blank)
+                *out = parse_world(line, reply_timeout_ms);
             size_t used = (size_t)(nl - line) + 1;
             memmove(line, line + used, line_len - used);
             line_len -= used;
-            if (wait_ms < 0 && applied)
-                return applied;
-            continue;
+            if (blank)
+                continue;
+            return 1;
         }
         if (line_len >= sizeof line - 1) {
             fprintf(stderr, "fil: world record too long\n");
             exit(2);
         }
         struct pollfd p = {.fd = 0, .events = POLLIN};
-        int ready = poll(&p, 1, applied ? 0 : wait_ms);
+        int ready = poll(&p, 1, wait_ms);
         if (ready < 0 && errno == EINTR) {
             if (stop_requested)
                 return -1;
             continue;
         }
         if (ready <= 0)
-            return applied;
+            return 0;
         ssize_t n = read(0, line + line_len, sizeof line - 1 - line_len);
         if (n <= 0)
             return -1;
@@ -156,7 +171,10 @@ static void run(enum mode mode, int reply_timeout_ms, avr_cycle_count_t limit)
         fil_link_flush(&F);
         if (mode == LOCKSTEP) {
             /* The AVR waits, frozen, for the host's answer to this sweep. */
-            fil_link_wait_frame(&F, reply_timeout_ms);
+            if (!fil_link_wait_frame(&F, reply_timeout_ms) && fil_link_hears(&F) &&
+                reply_timeout_ms > 0)
+                printf("L %llu %u\n", (unsigned long long)(F.avr->cycle / FIL_CYCLES_PER_US),
+                       (unsigned)F.link.last_sensor_seq);
             fil_link_push(&F);
         }
     }
@@ -182,25 +200,67 @@ static double wall_s(void)
     return (double)ts.tv_sec + ts.tv_nsec * 1e-9;
 }
 
+static unsigned long long avr_us(void)
+{
+    return (unsigned long long)(F.avr->cycle / FIL_CYCLES_PER_US);
+}
+
+/* W: the AVR frozen until a host hears it (or the timeout), so a run starts
+ * the same way whenever the host comes. Answers "P t_us 0|1". */
+static void wait_for_host(int timeout_ms)
+{
+    fil_link_wait_host(&F, 1, timeout_ms);
+    printf("P %llu %d\n", avr_us(), fil_link_hears(&F));
+    fflush(stdout);
+}
+
+/* Q: the world is done. Wait until the host has closed the port (or the
+ * timeout), deliver what it sent last (its exit STOP), run the AVR long
+ * enough to take it in, and answer "Q t_us". */
+#define QUIESCE_CYCLES (5UL * F_CPU / 1000UL) /* 5 ms: a maximum frame needs 5.4 ms of line */
+static void quiesce(int timeout_ms)
+{
+    fil_link_flush(&F);
+    fil_link_wait_host(&F, 0, timeout_ms);
+    fil_link_push(&F);
+    run(FREE, 0, F.avr->cycle + QUIESCE_CYCLES);
+    printf("Q %llu\n", avr_us());
+    fflush(stdout);
+}
+
+static int other_record(const struct record *r)
+{
+    if (r->kind == 'W')
+        wait_for_host(r->timeout_ms);
+    else if (r->kind == 'Q')
+        quiesce(r->timeout_ms);
+    return r->kind != 'R';
+}
+
 static void serve_lockstep(int reply_timeout_ms)
 {
-    for (uint32_t k = 0; !stop_requested; k++) {
-        int timeout = reply_timeout_ms;
-        if (read_world(-1, &timeout) < 0)
+    struct record r;
+    for (uint32_t k = 0; !stop_requested;) {
+        if (read_world(-1, reply_timeout_ms, &r) < 0)
             return;
+        if (other_record(&r))
+            continue;
         fil_link_poll(&F); /* the host's presence and bytes, at the period start */
         fil_link_push(&F);
-        run(LOCKSTEP, timeout, (avr_cycle_count_t)-1);
-        end_period(k);
+        run(LOCKSTEP, r.timeout_ms, (avr_cycle_count_t)-1);
+        end_period(k++);
     }
 }
 
 static void serve_free(double pace)
 {
     double t0 = wall_s();
-    int unused = 0;
+    struct record r;
     for (uint32_t k = 0; !stop_requested;) {
-        if (read_world(0, &unused) < 0)
+        int got;
+        while ((got = read_world(0, 0, &r)) > 0)
+            other_record(&r);
+        if (got < 0)
             return;
         fil_link_poll(&F);
         fil_link_push(&F);
@@ -216,6 +276,20 @@ static void serve_free(double pace)
                 poll(p, F.link.host ? 2 : 1, (int)(ahead * 1000.0));
             }
         }
+    }
+}
+
+/* simavr 1.6 declares the ATmega328P's Timer1 mode 14 as phase-correct PWM
+ * (later versions fix this; the datasheet's mode 14 is fast PWM with TOP =
+ * ICR1), and in that mode it never applies a new OCR1A/OCR1B: the outputs
+ * would keep the duty of the first configuration. Declare it as the
+ * datasheet does before the firmware runs. */
+static void fix_timer1_mode14(avr_t *avr)
+{
+    for (avr_io_t *io = avr->io_port; io; io = io->next) {
+        avr_timer_t *t = (avr_timer_t *)io; /* the io module is the timer's first member */
+        if (io->kind && !strcmp(io->kind, "timer") && t->name == '1')
+            t->wgm_op[14] = (avr_timer_wgm_t)AVR_TIMER_WGM_ICFASTPWM();
     }
 }
 
@@ -273,11 +347,12 @@ int main(int argc, char **argv)
         fprintf(stderr, "fil: simavr has no %s\n", fw.mmcu);
         return 2;
     }
+    fix_timer1_mode14(F.avr);
     avr_load_firmware(F.avr, &fw);
     F.avr->log = LOG_WARNING;
     F.avr->sleep = no_wall_clock_sleep;
     F.avr->reset = on_reset;
-    /* INT0/INT1 share pins with DTR# and the left PWM. The firmware leaves
+    /* INT0/INT1 share pins with trigger lines B and C. The firmware leaves
      * them disabled, but simavr polls a low level-triggered pin every
      * cycle unless told not to; that would only slow the simulation. */
     avr_extint_set_strict_lvl_trig(F.avr, 0, 0);

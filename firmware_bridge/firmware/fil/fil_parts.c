@@ -23,14 +23,15 @@
 /* Trigger pulses are accepted from 9.5 us: the firmware's 10 us pulse,
  * less what the cycle counts of the pin writes may shave off. */
 #define MIN_TRIGGER_CYCLES (ED_TRIG_PULSE_US * FIL_CYCLES_PER_US - FIL_CYCLES_PER_US / 2)
-/* Timer2's TCCR2A and its output-connect bits (ATmega328P "Register
- * Summary"): while COM2x1 is set the timer drives the PWM pin. */
-#define TCCR2A_ADDR 0xB0
-#define COM2A1_MASK 0x80 /* OC2A: right motor */
-#define COM2B1_MASK 0x20 /* OC2B: left motor */
+/* Timer1's TCCR1A and its output-connect bits (ATmega328P "Register
+ * Summary"): while COM1x1 is set the timer drives the PWM pin. */
+#define TCCR1A_ADDR 0x80
+#define COM1A1_MASK 0x80 /* OC1A: left motor */
+#define COM1B1_MASK 0x20 /* OC1B: right motor */
 /* M records: a channel moved by more than the meter's jitter, the few
- * cycles by which simavr may deliver a timer edge late (1.5 permille). */
-#define REPORT_STEP_PERMILLE 2.5
+ * cycles by which simavr may deliver a timer edge late (under 0.5 permille
+ * of a 16,000-cycle PWM period). */
+#define REPORT_STEP_PERMILLE 1.0
 
 struct echo_pulse {
     struct fil *f;
@@ -45,7 +46,7 @@ struct pin_hook {
 
 static struct echo_pulse pulses[ED_NUM_SENSORS];
 static struct pin_hook trig_hooks[ED_SLOTS], pwm_hooks[2], dir_hooks[2];
-static const uint8_t com_mask[2] = {COM2B1_MASK, COM2A1_MASK};
+static const uint8_t com_mask[2] = {COM1A1_MASK, COM1B1_MASK};
 static const uint8_t slot_sensors[ED_SLOTS] = ED_SLOT_SENSORS;
 
 static avr_irq_t *pin_irq(avr_t *avr, int pin)
@@ -133,7 +134,8 @@ static void close_segment(struct fil_meter *m, avr_cycle_count_t now)
     m->seg_start = now;
 }
 
-/* An M record when a channel's duty or direction changed. */
+/* An M record when a channel's duty or direction changed, stamped with the
+ * time the new duty began (it is known only a cycle or two later). */
 static void report(struct fil *f, avr_cycle_count_t at)
 {
     double now[2] = {signed_duty(&f->meter[0]), signed_duty(&f->meter[1])};
@@ -156,19 +158,9 @@ static avr_cycle_count_t meter_idle(avr_t *avr, avr_cycle_count_t when, void *pa
     if (when - m->last_edge >= 2u * ED_PWM_PERIOD_CYCLES) {
         m->duty = m->level ? 1000.0 : 0.0;
         m->have_cycle = 0;
-        m->window_n = 0;
-        report(h->f, when);
+        report(h->f, m->last_edge); /* the level has held since its last edge */
     }
     return 0;
-}
-
-static void window_add(struct fil_meter *m, avr_cycle_count_t high, avr_cycle_count_t len)
-{
-    m->window_high[m->window_i] = high;
-    m->window_len[m->window_i] = len;
-    m->window_i = (uint8_t)((m->window_i + 1u) % FIL_METER_WINDOW);
-    if (m->window_n < FIL_METER_WINDOW)
-        m->window_n++;
 }
 
 static void pwm_edge(struct pin_hook *h, uint32_t value)
@@ -184,14 +176,14 @@ static void pwm_edge(struct pin_hook *h, uint32_t value)
     if (level) {
         if (m->have_cycle && now - m->last_rise <= 2u * ED_PWM_PERIOD_CYCLES) {
             double duty = 1000.0 * (double)(m->last_fall - m->last_rise) / (double)(now - m->last_rise);
-            window_add(m, m->last_fall - m->last_rise, now - m->last_rise);
             /* Two cycles alike: a new duty, not the odd cycle of a change. */
             if (duty - m->last_cycle < REPORT_STEP_PERMILLE && m->last_cycle - duty < REPORT_STEP_PERMILLE) {
                 m->duty = duty;
-                report(h->f, now);
+                report(h->f, m->prev_rise); /* the first of the two began then */
             }
             m->last_cycle = duty;
         }
+        m->prev_rise = m->last_rise;
         m->last_rise = now;
         m->have_cycle = 1;
     } else {
@@ -204,7 +196,7 @@ static void pwm_edge(struct pin_hook *h, uint32_t value)
 
 static int timer_drives(struct pin_hook *h)
 {
-    return (h->f->avr->data[TCCR2A_ADDR] & com_mask[h->index]) != 0;
+    return (h->f->avr->data[TCCR1A_ADDR] & com_mask[h->index]) != 0;
 }
 
 /* simavr raises a port's pins with their PORT bits whenever the firmware
@@ -224,6 +216,25 @@ static void pwm_timer_changed(avr_irq_t *irq, uint32_t value, void *param)
         pwm_edge(param, value);
 }
 
+/* When the firmware disconnects a PWM output (TCCR1A's COM1x1 cleared), the
+ * pin takes its PORT bit at once, as the datasheet says. simavr raises the
+ * pin only when PORT itself changes, so the meter reads the level here. */
+static uint8_t tccr1a_shadow;
+static void tccr1a_written(struct avr_t *avr, avr_io_addr_t addr, uint8_t v, void *param)
+{
+    static const int pwm_pins[2] = {ED_PIN_MOTOR_L_PWM, ED_PIN_MOTOR_R_PWM};
+    (void)addr;
+    (void)param;
+    for (uint8_t ch = 0; ch < 2; ch++) {
+        int pin = pwm_pins[ch];
+        if ((tccr1a_shadow & com_mask[ch]) && !(v & com_mask[ch])) {
+            uint8_t port = avr->data[0x25 + 3 * ED_PIN_PORT(pin)]; /* PORTx, "Register Summary" */
+            pwm_edge(&pwm_hooks[ch], (port >> ED_PIN_BIT(pin)) & 1u);
+        }
+    }
+    tccr1a_shadow = v;
+}
+
 static void dir_changed(avr_irq_t *irq, uint32_t value, void *param)
 {
     struct pin_hook *h = param;
@@ -241,6 +252,8 @@ static void dir_changed(avr_irq_t *irq, uint32_t value, void *param)
     m->last_cycle = -1000.0;
 }
 
+/* The duty at the period's end: of the last complete PWM cycle (the duty
+ * a command set shows within two cycles), or the constant level. */
 void fil_meter_period(struct fil *f, avr_cycle_count_t now, double now_permille[2],
                       double mean_permille[2])
 {
@@ -248,16 +261,10 @@ void fil_meter_period(struct fil *f, avr_cycle_count_t now, double now_permille[
         struct fil_meter *m = &f->meter[ch];
         close_segment(m, now);
         double duty = m->duty;
-        if (now - m->last_edge >= 2u * ED_PWM_PERIOD_CYCLES) {
+        if (now - m->last_edge >= 2u * ED_PWM_PERIOD_CYCLES)
             duty = m->level ? 1000.0 : 0.0;
-        } else if (m->window_n) { /* the last few PWM cycles average out edge jitter */
-            double high = 0, len = 0;
-            for (uint8_t i = 0; i < m->window_n; i++) {
-                high += (double)m->window_high[i];
-                len += (double)m->window_len[i];
-            }
-            duty = 1000.0 * high / len;
-        }
+        else if (m->have_cycle && m->last_cycle >= 0.0)
+            duty = m->last_cycle;
         now_permille[ch] = m->reverse && duty != 0.0 ? -duty : duty;
         mean_permille[ch] = 1000.0 * m->integral / (double)FIL_PERIOD_CYCLES;
         m->integral = 0.0;
@@ -270,7 +277,7 @@ void fil_parts_attach(struct fil *f)
     static const int echo_pins[ED_NUM_SENSORS] = ED_ECHO_PINS;
     static const int pwm_pins[2] = {ED_PIN_MOTOR_L_PWM, ED_PIN_MOTOR_R_PWM};
     static const int dir_pins[2] = {ED_PIN_MOTOR_L_DIR, ED_PIN_MOTOR_R_DIR};
-    static const int timer_comp[2] = {AVR_TIMER_COMPB, AVR_TIMER_COMPA}; /* OC2B left, OC2A right */
+    static const int timer_comp[2] = {AVR_TIMER_COMPA, AVR_TIMER_COMPB}; /* OC1A left, OC1B right */
     for (uint8_t i = 0; i < ED_NUM_SENSORS; i++) {
         f->sonar.echo[i] = pin_irq(f->avr, echo_pins[i]);
         f->sonar.range_mm[i] = FIL_RANGE_NO_ECHO;
@@ -284,7 +291,9 @@ void fil_parts_attach(struct fil *f)
         pwm_hooks[ch] = (struct pin_hook){f, ch};
         dir_hooks[ch] = (struct pin_hook){f, ch};
         avr_irq_register_notify(pin_irq(f->avr, pwm_pins[ch]), pwm_pin_changed, &pwm_hooks[ch]);
-        avr_irq_register_notify(avr_io_getirq(f->avr, AVR_IOCTL_TIMER_GETIRQ('2'),
+        if (ch == 0) /* after the timer's own handler, which stores the value */
+            avr_register_io_write(f->avr, TCCR1A_ADDR, tccr1a_written, f);
+        avr_irq_register_notify(avr_io_getirq(f->avr, AVR_IOCTL_TIMER_GETIRQ('1'),
                                               TIMER_IRQ_OUT_COMP + timer_comp[ch]),
                                 pwm_timer_changed, &pwm_hooks[ch]);
         avr_irq_register_notify(pin_irq(f->avr, dir_pins[ch]), dir_changed, &dir_hooks[ch]);
@@ -304,12 +313,12 @@ void fil_parts_reset(struct fil *f)
     }
     f->sonar.busy = 0;
     f->sonar.trig_high = 0;
+    tccr1a_shadow = 0; /* the reset cleared TCCR1A */
     for (uint8_t ch = 0; ch < 2; ch++) {
         avr_raise_irq(pin_irq(f->avr, pwm_pins[ch]), 0);
         avr_raise_irq(pin_irq(f->avr, dir_pins[ch]), !ED_DIR_REVERSE_LEVEL);
         f->meter[ch].duty = 0.0;
         f->meter[ch].have_cycle = 0;
-        f->meter[ch].window_n = 0;
     }
     report(f, f->avr->cycle);
 }

@@ -41,8 +41,6 @@ uint8_t board_echo_take(uint8_t sensor, uint32_t *rise_us, uint32_t *fall_us);
 
 /* Motor duty [permille], -1000..1000; the sign selects the direction. */
 void board_motors(int16_t left_permille, int16_t right_permille);
-/* 1 while the host asserts its DTR line (it has the port open). */
-uint8_t board_host_present(void);
 void board_led(uint8_t on);
 
 /* Received bytes, at most cap; returns how many. */

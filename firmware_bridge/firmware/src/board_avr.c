@@ -1,8 +1,8 @@
 /*
  * Board layer on the ATmega328P: the one file with AVR registers.
  *
- * Timer1 is the clock (1 ms compare interrupt, 0.5 us counter), Timer2 makes
- * the motor PWM, pin-change interrupts timestamp the HC-SR04 echo edges
+ * Timer1 is the clock (1 ms overflow interrupt, 0.5 us counter) and makes
+ * the motor PWM on OC1A/OC1B, pin-change interrupts timestamp the HC-SR04 echo edges
  * (the ISR only stores times and sets flags; the device logic turns them
  * into ranges), and UART0 moves bytes through two ring buffers. Pins and
  * clock choices are in board_config.h.
@@ -17,8 +17,12 @@
 #include "board.h"
 #include "board_config.h"
 
-#if ED_PIN_MOTOR_R_PWM != ED_PIN(B, 3) || ED_PIN_MOTOR_L_PWM != ED_PIN(D, 3)
-#error "motor PWM pins must be OC2A (PB3) and OC2B (PD3): Timer2 drives them"
+#if ED_PIN_MOTOR_L_PWM != ED_PIN(B, 1) || ED_PIN_MOTOR_R_PWM != ED_PIN(B, 2)
+#error "motor PWM pins must be OC1A (PB1) and OC1B (PB2): Timer1 drives them"
+#endif
+#if F_CPU / ED_TIMER1_PRESCALER / ED_PWM_STEPS != 1000000UL / ED_TICK_US || \
+    F_CPU / ED_TIMER1_PRESCALER != 2000000UL
+#error "Timer1 must tick at 2 MHz (micros = ticks / 2) and wrap once per ED_TICK_US"
 #endif
 
 /* Data-space addresses of a port's registers: PINB 0x23, DDRB 0x24, PORTB
@@ -47,7 +51,8 @@ static volatile uint8_t rx_buf[RX_SIZE], rx_head, rx_tail, rx_lost;
 static volatile uint8_t tx_buf[TX_SIZE], tx_head, tx_tail;
 static volatile uint8_t echo_prev, echo_rose, echo_fell;
 static volatile uint32_t echo_rise_us[7], echo_fall_us[7];
-static uint8_t duty_ocr[2], duty_mode[2], dir_rev[2]; /* [0] left (OC2B), [1] right (OC2A) */
+static uint16_t duty_ocr[2];
+static uint8_t duty_mode[2], dir_rev[2]; /* [0] left (OC1A), [1] right (OC1B) */
 
 /* Before main and before .data/.bss are set up: keep the reset cause and
  * stop the watchdog, which stays on at the shortest period after a
@@ -65,7 +70,7 @@ uint8_t board_reset_flags(void)
     return reset_flags;
 }
 
-ISR(TIMER1_COMPA_vect)
+ISR(TIMER1_OVF_vect)
 {
     ms_count++;
 }
@@ -78,7 +83,7 @@ uint32_t board_micros(void)
     cli();
     ms = ms_count;
     ticks = TCNT1;
-    if ((TIFR1 & _BV(OCF1A)) && ticks < 1000u)
+    if ((TIFR1 & _BV(TOV1)) && ticks < ED_PWM_STEPS / 2u)
         ms++; /* the counter wrapped, its interrupt is still pending */
     SREG = sreg;
     return ms * ED_TICK_US + (ticks >> 1);
@@ -165,35 +170,26 @@ void board_trigger(uint8_t slot)
 
 enum { PWM_OFF = 0, PWM_ON = 1, PWM_FULL = 2 };
 
-/* OCR for 1..999 permille: the pin is high for OCR + 1 of 256 counts, so
- * the duty is within half a step (2 permille) of the command; OCR 255
- * would be a constant level, left to PWM_FULL. */
-static uint8_t permille_to_ocr(uint16_t p)
-{
-    uint16_t v = (uint16_t)(((uint32_t)p * ED_PWM_STEPS + 500u) / 1000u);
-    if (v)
-        v--;
-    return v > ED_PWM_STEPS - 2u ? (uint8_t)(ED_PWM_STEPS - 2u) : (uint8_t)v;
-}
-
-/* Set one channel; registers are written only when something changes. */
+/* Set one channel; registers are written only when something changes.
+ * 1..999 permille: the pin is high for OCR + 1 of the cycle's 2000 ticks,
+ * so OCR = 2p - 1 gives exactly p permille. */
 static void pwm_set(uint8_t ch, uint16_t p)
 {
     uint8_t mode = p == 0 ? PWM_OFF : (p >= 1000u ? PWM_FULL : PWM_ON);
-    uint8_t ocr = mode == PWM_ON ? permille_to_ocr(p) : 0;
-    uint8_t com = ch ? _BV(COM2A1) : _BV(COM2B1);
+    uint16_t ocr = mode == PWM_ON ? (uint16_t)(2u * p - 1u) : 0u;
+    uint8_t com = ch ? _BV(COM1B1) : _BV(COM1A1);
     if (mode == duty_mode[ch] && ocr == duty_ocr[ch])
         return;
     if (mode == PWM_ON) {
         if (ch)
-            OCR2A = ocr;
+            OCR1B = ocr; /* double-buffered: takes effect at the next BOTTOM */
         else
-            OCR2B = ocr;
-        TCCR2A |= com; /* clear on compare match, set at BOTTOM */
+            OCR1A = ocr;
+        TCCR1A |= com; /* clear on compare match, set at BOTTOM */
     } else {
         /* 0 and 1000 permille are constant levels from the port, without
-         * fast PWM's one-count spike at OCR = 0. */
-        TCCR2A &= (uint8_t)~com;
+         * fast PWM's one-tick spike at OCR = 0. */
+        TCCR1A &= (uint8_t)~com;
         if (ch) {
             if (mode == PWM_FULL) HIGH(ED_PIN_MOTOR_R_PWM); else LOW(ED_PIN_MOTOR_R_PWM);
         } else {
@@ -233,11 +229,6 @@ void board_motors(int16_t left_permille, int16_t right_permille)
 }
 
 /* -- host link ---------------------------------------------------------------------- */
-
-uint8_t board_host_present(void)
-{
-    return !IS_HIGH(ED_PIN_HOST_DTR); /* DTR# is active low */
-}
 
 void board_led(uint8_t on)
 {
@@ -328,7 +319,6 @@ static void pins_init(void)
     OUTPUT(ED_PIN_TRIG_C);
     LOW(ED_PIN_LED);
     OUTPUT(ED_PIN_LED);
-    HIGH(ED_PIN_HOST_DTR); /* input with pull-up */
     /* Echo pins stay inputs without pull-up: the HC-SR04 drives them. */
 }
 
@@ -352,16 +342,14 @@ void board_init(void)
 {
     cli();
     pins_init();
-    /* Timer1, CTC mode 4, clk/8: compare match A every 1 ms. */
-    TCCR1A = 0;
-    TCCR1B = _BV(WGM12) | _BV(CS11);
-    OCR1A = (uint16_t)(F_CPU / ED_TIMER1_PRESCALER / (1000000UL / ED_TICK_US) - 1u);
+    /* Timer1, fast PWM mode 14 (WGM13..10 = 1110, TOP = ICR1), clk/8: one
+     * cycle and one overflow interrupt per 1 ms; outputs connected per
+     * channel in pwm_set. */
+    TCCR1A = _BV(WGM11);
+    ICR1 = (uint16_t)(ED_PWM_STEPS - 1u);
     TCNT1 = 0;
-    TIMSK1 = _BV(OCIE1A);
-    /* Timer2, fast PWM mode 3, clk/8; outputs connected per channel in pwm_set. */
-    TCCR2A = _BV(WGM21) | _BV(WGM20);
-    TCCR2B = _BV(CS21);
-    TIMSK2 = 0;
+    TCCR1B = _BV(WGM13) | _BV(WGM12) | _BV(CS11);
+    TIMSK1 = _BV(TOIE1);
     /* UART0: double speed, UBRR = F_CPU / (8 baud) - 1 rounded = 16 at
      * 16 MHz: 117647 bit/s, +2.1 % (datasheet "Examples of Baud Rate
      * Setting"), 8N1, receive interrupt on. */

@@ -28,29 +28,28 @@
 
 /* UART0 (fixed by the chip): D0 = PD0 RXD, D1 = PD1 TXD. On an Uno these
  * go to the USB bridge; on a Raspberry Pi wire TXD->GPIO15 RXD and
- * RXD<-GPIO14 TXD through a 5 V -> 3.3 V level shifter. */
+ * RXD<-GPIO14 TXD through a 5 V <-> 3.3 V level shifter. The firmware
+ * talks from boot on: a USB bridge or a UART drops what nobody reads. */
 
-/* Host present, active low (a USB-serial bridge's DTR# or a Pi GPIO that
- * the car computer drives low while it has the link open). Internal
- * pull-up: unwired reads "no host". Tie it to GND for "always present". */
-#define ED_PIN_HOST_DTR ED_PIN(D, 2) /* D2 */
-
-/* Motor driver in PWM + DIR mode (e.g. Cytron MDD10A, <= 20 kHz PWM). The
- * PWM pins must be OC2B and OC2A: Timer2 generates the duty in hardware.
- * Put 10 kOhm pull-downs on both PWM lines so the motors stay off while the
- * MCU is in reset or in its bootloader (its pins are inputs then). */
-#define ED_PIN_MOTOR_L_PWM ED_PIN(D, 3) /* D3 = OC2B */
+/* Motor driver in PWM + DIR mode (L298N: PWM on ENA/ENB, DIR on IN1/IN3
+ * with IN2/IN4 driven inverted; TB6612FNG: PWMA/PWMB and AIN1/BIN1, with
+ * AIN2/BIN2 inverted; or a PWM + DIR driver such as the Cytron MDD10A).
+ * The PWM pins must be OC1A and OC1B: Timer1 generates the duty in
+ * hardware. Put 10 kOhm pull-downs on both PWM lines so the motors stay
+ * off while the MCU is in reset or in its bootloader (its pins are inputs
+ * then). */
+#define ED_PIN_MOTOR_L_PWM ED_PIN(B, 1) /* D9 = OC1A */
 #define ED_PIN_MOTOR_L_DIR ED_PIN(D, 4) /* D4 */
 #define ED_PIN_MOTOR_R_DIR ED_PIN(D, 7) /* D7 */
-#define ED_PIN_MOTOR_R_PWM ED_PIN(B, 3) /* D11 = OC2A */
+#define ED_PIN_MOTOR_R_PWM ED_PIN(B, 2) /* D10 = OC1B */
 /* DIR level that means reverse (negative permille); the other is forward. */
 #define ED_DIR_REVERSE_LEVEL 1
 
 /* HC-SR04 triggers: one line per firing slot, shared by the sensors of the
  * slot (they are fired together anyway). */
 #define ED_PIN_TRIG_A ED_PIN(B, 0) /* D8: sensors 0, 3, 6 */
-#define ED_PIN_TRIG_B ED_PIN(B, 1) /* D9: sensors 1, 4 */
-#define ED_PIN_TRIG_C ED_PIN(B, 2) /* D10: sensors 2, 5 */
+#define ED_PIN_TRIG_B ED_PIN(D, 2) /* D2: sensors 1, 4 */
+#define ED_PIN_TRIG_C ED_PIN(D, 3) /* D3: sensors 2, 5 */
 #define ED_TRIG_PINS {ED_PIN_TRIG_A, ED_PIN_TRIG_B, ED_PIN_TRIG_C}
 #define ED_TRIG_PULSE_US 10 /* [us] HC-SR04 datasheet: >= 10 us high starts a ping */
 
@@ -68,19 +67,19 @@
     {ED_PIN_ECHO0, ED_PIN_ECHO1, ED_PIN_ECHO2, ED_PIN_ECHO3, ED_PIN_ECHO4, ED_PIN_ECHO5, \
      ED_PIN_ECHO6}
 
-#define ED_PIN_LED ED_PIN(B, 5) /* D13, the Uno's on-board LED: lit while a host is greeted */
-/* Free: D5 (PD5), D6 (PD6). */
+#define ED_PIN_LED ED_PIN(B, 5) /* D13, the Uno's on-board LED: lit while commands drive the motors */
+/* Free: D5 (PD5), D6 (PD6), D11 (PB3). */
 
-/* Timer1: the clock. CTC at F_CPU / 8 = 2 MHz (0.5 us ticks), compare
- * match A every 1 ms (OCR1A = 1999) counts milliseconds; micros are
- * ms * 1000 + TCNT1 / 2 (datasheet "16-bit Timer/Counter1", CTC mode 4). */
+/* Timer1: the clock and the motor PWM. Fast PWM mode 14 (TOP = ICR1 =
+ * 1999) at F_CPU / 8 = 2 MHz: 0.5 us ticks, one PWM cycle and one overflow
+ * interrupt per 1 ms; micros are ms * 1000 + TCNT1 / 2 (datasheet "16-bit
+ * Timer/Counter1", "Fast PWM Mode"). 2000 steps per cycle make every whole
+ * permille exact: p permille is high for 2p ticks (OCR1x = 2p - 1). 1 kHz
+ * suits the L298N (slow switching) and any driver rated for more. */
 #define ED_TIMER1_PRESCALER 8
 #define ED_TICK_US 1000UL /* [us] */
-/* Timer2: motor PWM. Fast PWM mode 3 (TOP = 0xFF) at F_CPU / 8 / 256 =
- * 7.8125 kHz, 256 duty steps (datasheet "8-bit Timer/Counter2"). */
-#define ED_PWM_PRESCALER 8
-#define ED_PWM_STEPS 256
-#define ED_PWM_PERIOD_CYCLES (ED_PWM_PRESCALER * ED_PWM_STEPS) /* [CPU cycles] 2048 */
+#define ED_PWM_STEPS 2000 /* timer ticks per PWM cycle, TOP + 1 */
+#define ED_PWM_PERIOD_CYCLES (ED_TIMER1_PRESCALER * ED_PWM_STEPS) /* [CPU cycles] 16000 */
 /* Hardware watchdog: WDP = 3, 16K cycles of the 128 kHz watchdog
  * oscillator = 128 ms typ. (datasheet "Watchdog Timer Prescale Select";
  * avr-libc WDTO_120MS). The main loop wakes every 1 ms, so only a stall

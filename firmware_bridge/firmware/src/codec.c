@@ -110,7 +110,8 @@ enum ed_reject ed_check_values(const struct ed_message *m)
             uint8_t st = m->u.sensor.status[i];
             if (!range_ok(mm) || (st & (uint8_t)~ED_STATUS_MASK))
                 return ED_REJECT_VALUE;
-            if ((st & ED_STATUS_NO_ECHO) && mm != ED_NO_ECHO_MM)
+            /* ED_NO_ECHO_MM and the NO_ECHO bit come together, each needs the other. */
+            if (((st & ED_STATUS_NO_ECHO) != 0) != (mm == ED_NO_ECHO_MM))
                 return ED_REJECT_VALUE;
         }
         return ED_OK;

@@ -43,7 +43,7 @@ enum ed_msg_type {
 
 /* SensorStatus bits, one byte per sensor. */
 enum {
-    ED_STATUS_NO_ECHO = 0x01, /* ping timed out; range must be ED_NO_ECHO_MM */
+    ED_STATUS_NO_ECHO = 0x01, /* ping timed out; set exactly when the range is ED_NO_ECHO_MM */
     ED_STATUS_STUCK = 0x02,
     ED_STATUS_TIMEOUT = 0x04, /* echo line stuck: sensor unplugged or broken */
     ED_STATUS_STALE = 0x08,

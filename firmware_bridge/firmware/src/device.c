@@ -36,8 +36,6 @@ static uint16_t saturate16(uint32_t v)
 static void send_status(struct ed_device *d)
 {
     struct ed_message m;
-    if (d->host != ED_HOST_GREETED)
-        return; /* nobody to hear it: not sent, not counted */
     uint32_t crc = d->rx.stats.rejects[ED_REJECT_CRC];
     m.type = ED_DEVICE_STATUS;
     m.seq = d->status_seq;
@@ -67,6 +65,7 @@ static void set_motors(struct ed_device *d, int16_t left, int16_t right)
 
 void ed_device_init(struct ed_device *d, uint32_t now_us, uint8_t reset_flags)
 {
+    static const uint8_t flush = 0x00;
     memset(d, 0, sizeof *d);
     ed_decoder_init(&d->rx);
     d->watchdog = ED_WD_ARMED;
@@ -74,30 +73,12 @@ void ed_device_init(struct ed_device *d, uint32_t now_us, uint8_t reset_flags)
     if (reset_flags & ED_RESET_BROWNOUT)
         d->latched_faults |= ED_FAULT_BROWNOUT;
     set_motors(d, 0, 0);
-}
-
-/* -- host presence ---------------------------------------------------------- */
-
-static void update_host(struct ed_device *d, uint32_t now)
-{
-    if (!board_host_present()) {
-        d->host = ED_HOST_ABSENT;
-        board_led(0);
-        return;
-    }
-    if (d->host == ED_HOST_ABSENT) {
-        d->host = ED_HOST_SETTLING;
-        d->host_since_us = now;
-    } else if (d->host == ED_HOST_SETTLING && since(now, d->host_since_us) >= (int32_t)ED_HOST_SETTLE_US) {
-        /* A new host session: a fresh stream, greeted with who we are. */
-        d->host = ED_HOST_GREETED;
-        ed_decoder_reset(&d->rx);
-        d->sent_any = 0;
-        d->command_seen = 0;
-        board_led(1);
-        send_status(d);
-        d->status_due_us = now + ED_STATUS_PERIOD_US;
-    }
+    /* The greeting: a delimiter ends whatever the line carried before the
+     * (re)start, then who we are. A host that opens the port later hears
+     * the status of the next second. */
+    board_uart_write(&flush, 1);
+    send_status(d);
+    d->status_due_us = now_us + ED_STATUS_PERIOD_US;
 }
 
 /* -- commands ----------------------------------------------------------------- */
@@ -106,6 +87,7 @@ static void feed_watchdog(struct ed_device *d, uint32_t now)
 {
     d->last_command_us = now;
     d->fed = 1;
+    board_led(1);
     if (d->watchdog == ED_WD_TRIPPED) {
         d->watchdog = ED_WD_ARMED;
         send_status(d); /* tell the host the watchdog is armed again */
@@ -248,8 +230,6 @@ static void send_sweep(struct ed_device *d, uint32_t now)
             d->sensor_fault = 1;
     d->resolved = 0;
     d->sweep_sent = 1;
-    if (d->host != ED_HOST_GREETED)
-        return;
     m.type = ED_SENSOR_RANGES;
     m.seq = d->sensor_seq;
     m.u.sensor = d->sweep;
@@ -290,6 +270,7 @@ static void check_watchdog(struct ed_device *d, uint32_t now)
     if (since(now, d->last_command_us) >= (int32_t)ED_WATCHDOG_US) {
         d->watchdog = ED_WD_TRIPPED;
         set_motors(d, 0, 0);
+        board_led(0);
         send_status(d);
     }
 }
@@ -297,12 +278,11 @@ static void check_watchdog(struct ed_device *d, uint32_t now)
 void ed_device_poll(struct ed_device *d)
 {
     uint32_t now = board_micros();
-    update_host(d, now);
     drain_rx(d, now);
     update_echoes(d, now);
     run_schedule(d, now);
     check_watchdog(d, now);
-    if (d->host == ED_HOST_GREETED && since(now, d->status_due_us) >= 0) {
+    if (since(now, d->status_due_us) >= 0) {
         send_status(d);
         d->status_due_us += ED_STATUS_PERIOD_US;
         if (since(now, d->status_due_us) >= 0)

@@ -1,9 +1,9 @@
 /*
- * The device logic of the echodrive car controller, as the Python emulator
- * does it in realtime mode (docs/emulator.md): the HC-SR04 firing schedule,
+ * The device logic of the echodrive car controller, as docs/protocol.md
+ * ("Device requirements") asks of a device: the HC-SR04 firing schedule,
  * one SENSOR_RANGES frame per sweep, MOTOR_COMMAND handling, the 250 ms
- * motor watchdog, DEVICE_STATUS greeting and periodic status, and talking
- * only while a host is there.
+ * motor watchdog, the DEVICE_STATUS greeting at boot and every second. It
+ * talks from boot on, whether anyone listens or not.
  *
  * Portable C99 on top of board.h; no AVR headers.
  */
@@ -37,16 +37,15 @@
 #define ED_ECHO_RISE_TIMEOUT_US 5000UL               /* [us] */
 
 #define ED_WATCHDOG_US 250000UL     /* [us] no valid command this long: motors stop */
-#define ED_HOST_SETTLE_US 50000UL   /* [us] start talking this long after the host came */
 #define ED_STATUS_PERIOD_US 1000000UL /* [us] periodic DEVICE_STATUS */
 /* A non-STOP command must answer the latest sensor frame or the one before:
- * older answers come from data more than one sweep old. */
+ * older answers come from data more than one sweep old (docs/protocol.md,
+ * "Device requirements", the rule firmware_bridge/device/commands.py
+ * implements for the emulator). */
 #define ED_MAX_ANSWER_AGE 1u
 /* Test builds only (-DECHODRIVE_TEST_STALL): a HEARTBEAT with this uptime
  * stops the main loop so the hardware watchdog must reset the MCU. */
 #define ED_TEST_STALL_MAGIC 0x057A11EDUL
-
-enum ed_host_state { ED_HOST_ABSENT = 0, ED_HOST_SETTLING = 1, ED_HOST_GREETED = 2 };
 
 struct ed_device {
     struct ed_decoder rx;
@@ -54,23 +53,21 @@ struct ed_device {
     uint32_t fire_us[ED_NUM_SENSORS]; /* [us] trigger time of each sensor's ping */
     uint32_t rise_us[ED_NUM_SENSORS]; /* [us] echo rising edge */
     uint32_t sweep_start_us;
-    uint32_t host_since_us;
     uint32_t status_due_us;
     uint32_t last_command_us;
     uint32_t commands_received; /* valid MOTOR_COMMAND frames, applied or not */
-    uint32_t commands_ignored;  /* stale or repeated non-STOP commands */
+    uint32_t commands_ignored;  /* stale or repeated non-STOP commands (no wire field) */
     uint32_t frames_not_queued; /* frames the TX buffer had no room for */
     uint8_t measuring;   /* bit i: sensor i pinged, reading not resolved */
     uint8_t echo_high;   /* bit i: its echo rose, waiting for the fall */
     uint8_t resolved;    /* bit i: reading of this sweep is final */
     uint8_t next_slot;   /* 0..2: next slot to fire; ED_SLOTS: all fired */
-    uint8_t sweep_sent;  /* this sweep's frame is done (sent, or no host) */
-    uint8_t host;        /* enum ed_host_state */
+    uint8_t sweep_sent;  /* this sweep's frame is done */
     uint8_t sensor_seq;
     uint8_t status_seq;
-    uint8_t sent_any;    /* a sensor frame went to this host */
+    uint8_t sent_any;    /* a sensor frame went out since boot */
     uint8_t last_sent_seq;
-    uint8_t command_seen; /* a command was applied in this host session */
+    uint8_t command_seen; /* a command was applied since boot */
     uint8_t last_command_seq;
     uint8_t watchdog;    /* enum ed_watchdog_state */
     uint8_t fed;         /* a command was applied since boot */
@@ -79,10 +76,11 @@ struct ed_device {
     int16_t left_permille, right_permille;
 };
 
-/* Start at now_us with the motors stopped; reset_flags are ED_RESET_* bits. */
+/* Start at now_us with the motors stopped and greet: a 0x00 that flushes
+ * the line, then a DEVICE_STATUS. reset_flags are ED_RESET_* bits. */
 void ed_device_init(struct ed_device *d, uint32_t now_us, uint8_t reset_flags);
-/* One main-loop step: host presence, received bytes, echoes, the firing
- * schedule, the motor watchdog and the periodic status. Never blocks. */
+/* One main-loop step: received bytes, echoes, the firing schedule, the
+ * motor watchdog and the periodic status. Never blocks. */
 void ed_device_poll(struct ed_device *d);
 
 /* Reading of one echo pulse of width_us: mm and SensorStatus. */

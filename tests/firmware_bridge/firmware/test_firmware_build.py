@@ -7,7 +7,9 @@ import re
 import subprocess
 from pathlib import Path
 
-from fil_helpers import FIRMWARE_DIR, build_firmware, require_avr_gcc
+from fil_helpers import FIRMWARE_DIR, require
+
+from echodrive.firmware_bridge.device.fil_build import build
 
 FLASH_GOAL = 8 * 1024  # [bytes] of the ATmega328P's 32 KB
 RAM_GOAL = 1024  # [bytes] static RAM of its 2 KB; the stack has the rest
@@ -21,10 +23,10 @@ def make(*args: str) -> str:
 
 
 def test_make_size_reports_flash_and_ram_within_the_goals(tmp_path: Path) -> None:
-    require_avr_gcc()
+    require(harness=False)
     for stall_test in (False, True):
-        out = tmp_path / str(stall_test)
-        build_firmware(out, stall_test=stall_test)
+        elf = build(tmp_path, harness=False, stall_test=stall_test).elf
+        out = elf.parent
         report = make("size", f"BUILD={out}", *(["STALL_TEST=1"] if stall_test else []))
         flash = int(re.search(r"Program:\s+(\d+) bytes", report)[1])
         ram = int(re.search(r"Data:\s+(\d+) bytes", report)[1])
@@ -33,7 +35,7 @@ def test_make_size_reports_flash_and_ram_within_the_goals(tmp_path: Path) -> Non
 
 
 def test_make_flash_uploads_the_hex_with_avrdude() -> None:
-    require_avr_gcc()
+    require(harness=False)
     cmd = make("-n", "flash", "PORT=/dev/ttyACM7", "BUILD=/tmp/echodrive-fw")
     assert "avrdude -p m328p -c arduino -P /dev/ttyACM7 -b 115200" in cmd
     assert "-U flash:w:/tmp/echodrive-fw/echodrive.hex:i" in cmd
@@ -47,7 +49,7 @@ def run(*cmd: str) -> None:
 def test_arduino_sketch_builds_from_the_copied_sources(tmp_path: Path) -> None:
     """``make arduino`` gives a sketch whose .ino (C++) links against the C firmware
     as the Arduino core's main.cpp would: setup() once, then loop()."""
-    require_avr_gcc()
+    require(harness=False)
     sketch = tmp_path / "echodrive_firmware"
     make("arduino", f"SKETCH_OUT={sketch}")
     sources = sorted((sketch / "src").glob("*.c"))

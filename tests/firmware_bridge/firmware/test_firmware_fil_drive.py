@@ -4,9 +4,9 @@ from the motor pins are the ones commanded, and runs repeat exactly."""
 from __future__ import annotations
 
 import pytest
-from fil_helpers import NO_ECHO, FilHarness, Policy, SensorFrame, built
+from fil_helpers import NO_ECHO_MM, Bench, DeviceFrame, Motion, Policy, SensorFrame, Trigger
 
-WORLD = (812, 1530, 3990, NO_ECHO, 2210, 640, 20)  # [mm]
+WORLD = (812, 1530, 3990, NO_ECHO_MM, 2210, 640, 20)  # [mm]
 FORWARD, STOP, LEFT, RIGHT = range(4)
 #: (action, left, right) [permille], each held for HOLD periods.
 SCRIPT = (
@@ -21,13 +21,13 @@ SCRIPT = (
     (FORWARD, 1000, 1000),
 )
 HOLD = 3
-#: Timer2 has 256 duty steps: the firmware rounds to the nearest (1.95
-#: permille) except at 1 and 999 permille, one step from full off and on
-#: (2.9); the meter adds under 0.5. One step covers all of it.
-PWM_STEP = 1000 / 256  # [permille]
+#: Timer1 has 2000 steps per PWM cycle: every whole permille is exact on the
+#: pin. The meter reads edges up to a few cycles late (of 16,000 per PWM
+#: cycle): within 0.25 permille, so rounding gives back the command.
+METER_JITTER = 0.25  # [permille]
 
 
-def drive(fil: FilHarness) -> Policy:
+def drive(fil: Bench) -> Policy:
     policy = Policy()
     fil.open_host()
     for period in range(len(SCRIPT) * HOLD):
@@ -37,30 +37,33 @@ def drive(fil: FilHarness) -> Policy:
 
 
 def test_scripted_drive_reads_back_the_commanded_duties() -> None:
-    with FilHarness(built("harness"), built("firmware")) as fil:
+    with Bench() as fil:
         policy = drive(fil)
         assert len(policy.answered) == len(SCRIPT) * HOLD  # every sweep answered
         for period in fil.periods:
             _, left, right = SCRIPT[period.index // HOLD]
             # The answer to a period's sweep is applied in that period: its end reads it.
-            assert period.left == pytest.approx(left, abs=PWM_STEP), period
-            assert period.right == pytest.approx(right, abs=PWM_STEP), period
+            assert period.left == pytest.approx(left, abs=METER_JITTER), period
+            assert period.right == pytest.approx(right, abs=METER_JITTER), period
+            assert (round(period.left), round(period.right)) == (left, right)
             if period.index % HOLD:  # a whole period under one command: the mean too
-                assert period.left_mean == pytest.approx(left, abs=PWM_STEP), period
-                assert period.right_mean == pytest.approx(right, abs=PWM_STEP), period
+                assert period.left_mean == pytest.approx(left, abs=METER_JITTER), period
+                assert period.right_mean == pytest.approx(right, abs=METER_JITTER), period
 
 
 def test_lockstep_runs_are_reproducible() -> None:
     runs = []
     for _ in range(2):
-        with FilHarness(built("harness"), built("firmware")) as fil:
+        with Bench() as fil:
             drive(fil)
             frames = [m for m in fil.messages(SensorFrame)]
-            runs.append((fil.periods, fil.motions, fil.triggers, frames, fil.received))
+            runs.append((fil.periods, fil.of(Motion), fil.of(Trigger), frames, fil.received,
+                         fil.of(DeviceFrame)))  # fmt: skip
     assert runs[0][0] == runs[1][0]  # D records
     assert runs[0][1] == runs[1][1]  # M records, to the microsecond
     assert runs[0][2] == runs[1][2]  # trigger times
     assert runs[0][3] == runs[1][3]  # sensor frames, device_time_us included
+    assert runs[0][5] == runs[1][5]  # every frame leaving the UART, to the microsecond
     assert [(r.period, r.message) for r in runs[0][4]] == [
         (r.period, r.message) for r in runs[1][4]
     ]

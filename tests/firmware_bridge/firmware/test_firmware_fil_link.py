@@ -1,5 +1,5 @@
 """The firmware on simavr as a host sees it: greeting, sweeps, firing
-schedule, host presence, rejected frames and sensor readings."""
+schedule, a host that comes and goes, rejected frames and sensor readings."""
 
 from __future__ import annotations
 
@@ -8,79 +8,99 @@ from collections.abc import Iterator
 
 import pytest
 from fil_helpers import (
-    NO_ECHO,
-    SENSOR_ABSENT,
+    ABSENT_MM,
+    NO_ECHO_MM,
+    Bench,
+    DeviceFrame,
     DeviceStatus,
-    FilHarness,
     FrameDecoder,
+    Motion,
     Policy,
     SensorFrame,
-    built,
+    Trigger,
 )
 
-WORLD = (812, 1530, 3990, NO_ECHO, 2210, 640, 20)  # [mm]
+WORLD = (812, 1530, 3990, NO_ECHO_MM, 2210, 640, 20)  # [mm]
 #: What the device reports for WORLD: whole centimetres, as the sensor model.
 READ = (810, 1530, 3990, 0xFFFF, 2210, 640, 20)
 FORWARD = (0, 500, 500)
 FIRMWARE_VERSION = 0x0100
 WATCHDOG_TRIPPED, SENSOR_FAULT = 0x0001, 0x0002
+SENSOR_RANGES, DEVICE_STATUS = 1, 4
 
 
 @pytest.fixture
-def fil() -> Iterator[FilHarness]:
-    harness = FilHarness(built("harness"), built("firmware"))
-    yield harness
-    harness.close()
+def bench() -> Iterator[Bench]:
+    b = Bench()
+    yield b
+    b.close()
 
 
-def test_boot_greets_the_host_then_sends_the_first_sweep(fil: FilHarness) -> None:
-    fil.open_host()
-    first = fil.step(WORLD)
-    greeting, sweep = (r.message for r in fil.received[:2])
+def test_boot_greets_the_host_then_sends_the_first_sweep(bench: Bench) -> None:
+    bench.open_host()  # the AVR waits, frozen just after boot, until the host is heard
+    first = bench.step(WORLD)
+    greeting, sweep = (r.message for r in bench.received[:2])
     assert greeting == DeviceStatus(FIRMWARE_VERSION, 0, 0, 0, 0, 0, seq=0)
     assert type(sweep) is SensorFrame and sweep.seq == 0
     assert sweep.ranges_mm == READ and sweep.status == (0, 0, 0, 1, 0, 0, 0)
     assert 67_000 < sweep.device_time_us < 100_000  # measured and sent within the first period
     assert (first.left, first.right, first.left_mean, first.right_mean) == (0, 0, 0, 0)
-    assert fil.motions == []  # motors off from boot on
+    assert bench.of(Motion) == []  # motors off from boot on
+    # The harness saw the same two frames leave the UART, both heard.
+    assert [(f.type, f.seq, f.heard) for f in bench.of(DeviceFrame)] == [
+        (DEVICE_STATUS, 0, True),
+        (SENSOR_RANGES, 0, True),
+    ]
+    assert bench.host.decoder.stats.frames_dropped == 0
 
 
-def test_sensors_fire_in_three_slots_33ms_apart_one_frame_per_sweep(fil: FilHarness) -> None:
-    fil.open_host()
+def test_sensors_fire_in_three_slots_33ms_apart_one_frame_per_sweep(bench: Bench) -> None:
+    bench.open_host()
     for _ in range(10):
-        fil.step(WORLD)
-    slots = [t.slot for t in fil.triggers]
+        bench.step(WORLD)
+    slots = [t.slot for t in bench.of(Trigger)]
     assert slots == [0, 1, 2] * 10
-    times = [t.t_us for t in fil.triggers]
+    times = [t.t_us for t in bench.of(Trigger)]
     gaps = [b - a for a, b in itertools.pairwise(times)]
     # 33.3 ms, rounded to the firmware's 1 ms tick; slots fire on the sweep's clock.
     assert all(32_000 <= g <= 35_000 for g in gaps), gaps
     assert all(99_000 <= b - a <= 101_000 for a, b in itertools.pairwise(times[::3]))
-    frames = fil.messages(SensorFrame)
+    frames = bench.messages(SensorFrame)
     assert [f.seq for f in frames] == list(range(10))
-    assert [r.period for r in fil.received if type(r.message) is SensorFrame] == list(range(10))
+    assert [r.period for r in bench.received if type(r.message) is SensorFrame] == list(range(10))
 
 
-def test_device_talks_only_while_a_host_has_the_port_open(fil: FilHarness) -> None:
+def test_device_talks_from_boot_and_only_hosts_that_have_the_port_open_hear_it(
+    bench: Bench,
+) -> None:
+    """No host line on the board: the firmware always sends, and the pty, like a
+    USB bridge, drops what nobody reads. Nobody had the pty open yet, so the
+    harness must not take the master's EAGAIN for a host."""
     for _ in range(3):
-        fil.step(WORLD)
-    fil.open_host()  # arrives at 0.3 s of AVR time
+        bench.step(WORLD)
+    unheard = [f for f in bench.of(DeviceFrame) if f.type == SENSOR_RANGES]
+    assert [(f.seq, f.heard) for f in unheard] == [(0, False), (1, False), (2, False)]
+    bench.open_host()  # arrives at 0.3 s of AVR time, between two frames
     for _ in range(2):
-        fil.step(WORLD)
-    greeting, *rest = (r.message for r in fil.received)
-    assert type(greeting) is DeviceStatus and greeting.seq == 0
-    sweeps = [m for m in rest if type(m) is SensorFrame]
-    assert [s.seq for s in sweeps] == [0, 1]  # frames nobody heard were not sent
-    assert sweeps[0].device_time_us >= 300_000 + 50_000  # the 50 ms settling time
-    fil.close_host()
-    fil.step(WORLD)
-    fil.step(WORLD)
-    count = len(fil.received)
-    fil.open_host()
-    fil.step(WORLD)
-    again = [r.message for r in fil.received[count:]]
-    assert type(again[0]) is DeviceStatus and again[0].seq == 1  # a new host is greeted
-    assert [type(m) for m in again[1:]] == [SensorFrame] and again[1].seq == 2
+        bench.step(WORLD)
+    # It joins the stream at a frame boundary: no damaged first frame. The
+    # greeting went out at boot; the sweeps keep their numbers.
+    assert [type(m) for m in (r.message for r in bench.received)] == [SensorFrame] * 2
+    assert [m.seq for m in bench.messages(SensorFrame)] == [3, 4]
+    assert bench.host.decoder.stats.frames_dropped == 0
+    bench.close_host()
+    bench.step(WORLD)
+    bench.step(WORLD)
+    assert [f.heard for f in bench.of(DeviceFrame) if f.type == SENSOR_RANGES][-2:] == [False] * 2
+    count = len(bench.received)
+    bench.open_host()
+    for _ in range(4):  # past 1 s of AVR time: the periodic status
+        bench.step(WORLD)
+    again = [r.message for r in bench.received[count:]]
+    assert [m.seq for m in again if type(m) is SensorFrame] == [7, 8, 9, 10]
+    (status,) = [m for m in again if type(m) is DeviceStatus]
+    assert status.seq == 1 and status.commands_received == 0
+    assert bench.host.decoder.stats.frames_dropped == 0
 
 
 def _damaged(policy: Policy, frame_seq: int, kind: str) -> bytes:
@@ -101,7 +121,7 @@ def _damaged(policy: Policy, frame_seq: int, kind: str) -> bytes:
     return bytes(good)
 
 
-def test_damaged_commands_are_rejected_and_counted_in_device_status(fil: FilHarness) -> None:
+def test_damaged_commands_are_rejected_and_counted_in_device_status(bench: Bench) -> None:
     policy = Policy(FORWARD)
     damage = {2: "crc", 3: "framing", 4: "crc", 5: "framing", 6: "crc"}
 
@@ -110,11 +130,11 @@ def test_damaged_commands_are_rejected_and_counted_in_device_status(fil: FilHarn
             return _damaged(policy, message.seq, damage[message.seq])
         return policy(message)
 
-    fil.open_host()
-    periods = [fil.step(WORLD, reply) for _ in range(11)]
-    # The periodic status, 1 s after the greeting, counts the sweeps 0..9 answered.
+    bench.open_host()
+    periods = [bench.step(WORLD, reply) for _ in range(11)]
+    # The periodic status, 1 s after boot, counts the sweeps 0..9 answered.
     (status,) = [
-        r.message for r in fil.received if type(r.message) is DeviceStatus and r.period == 10
+        r.message for r in bench.received if type(r.message) is DeviceStatus and r.period == 10
     ]
     assert (status.crc_errors, status.framing_errors) == (3, 2)
     assert status.commands_received == 10 - len(damage)
@@ -122,19 +142,21 @@ def test_damaged_commands_are_rejected_and_counted_in_device_status(fil: FilHarn
     assert all(abs(p.left) < 600 and abs(p.right) < 600 for p in periods)  # 900 never applied
 
 
-def test_no_echo_and_absent_sensors_read_0xffff_with_their_status(fil: FilHarness) -> None:
-    world = (4500, NO_ECHO, 10, 4000, 3999, SENSOR_ABSENT, 25)
-    fil.open_host()
+def test_no_echo_and_absent_sensors_read_0xffff_with_their_status(bench: Bench) -> None:
+    world = (4500, NO_ECHO_MM, 10, 4000, 3999, ABSENT_MM, 25)
+    bench.open_host()
     for _ in range(11):
-        fil.step(world)
-    sweep = fil.messages(SensorFrame)[-1]
-    # Beyond 4 m and a ping without echo: NO_ECHO; below the blind zone: 20 mm;
-    # no module answering: NO_ECHO | TIMEOUT, and SENSOR_FAULT in the status.
+        bench.step(world)
+    sweep = bench.messages(SensorFrame)[-1]
+    # Beyond 4 m and a ping without echo: 0xFFFF with NO_ECHO; below the blind
+    # zone: 20 mm; no module answering: NO_ECHO | TIMEOUT and SENSOR_FAULT.
     assert sweep.ranges_mm == (0xFFFF, 0xFFFF, 20, 0xFFFF, 3990, 0xFFFF, 20)
     assert sweep.status == (1, 1, 0, 1, 0, 5, 0)
-    periodic = fil.messages(DeviceStatus)[-1]
+    pairs = zip(sweep.ranges_mm, sweep.status, strict=True)
+    assert all((mm == 0xFFFF) == bool(st & 1) for mm, st in pairs)  # one rule: both or neither
+    periodic = bench.messages(DeviceStatus)[-1]
     assert periodic.seq == 1 and periodic.fault_flags == SENSOR_FAULT
     for _ in range(10):
-        fil.step(WORLD)
-    assert fil.messages(SensorFrame)[-1].ranges_mm == READ
-    assert fil.messages(DeviceStatus)[-1].fault_flags == 0  # the sensor is back
+        bench.step(WORLD)
+    assert bench.messages(SensorFrame)[-1].ranges_mm == READ
+    assert bench.messages(DeviceStatus)[-1].fault_flags == 0  # the sensor is back

@@ -7,48 +7,56 @@ from collections.abc import Iterator
 
 import pytest
 from fil_helpers import (
-    NO_ECHO,
+    NO_ECHO_MM,
+    Bench,
+    Command,
     DeviceStatus,
-    FilHarness,
     Heartbeat,
     Motion,
     Policy,
+    Reset,
     SensorFrame,
     built,
     encode,
 )
 
-WORLD = (812, 1530, 3990, NO_ECHO, 2210, 640, 20)  # [mm]
+WORLD = (812, 1530, 3990, NO_ECHO_MM, 2210, 640, 20)  # [mm]
 FORWARD, STOP = (0, 500, 500), (1, 0, 0)
 WATCHDOG_US = 250_000  # [us] the protocol's motor watchdog
 #: The stop is timed from the answered sweep's device_time_us: the command
 #: reaches the device a few ms after it, and the loop checks every 1 ms; one
 #: sweep (100 ms) of tolerance on top covers both with room.
 SWEEP_US = 100_000
+LOOP_TICK_US = 1_000  # [us] the firmware's loop runs at least once per 1 ms tick
+COMMAND_WIRE_US = 13 * 10 * 1e6 / 117_647  # [us] a MOTOR_COMMAND at the firmware's 117,647 bit/s
 STALL_MAGIC = 0x057A11ED  # ED_TEST_STALL_MAGIC in firmware/src/device.h
 HW_WATCHDOG_US = (120_000, 140_000)  # [us] WDP = 3: 16K cycles of 128 kHz = 128 ms
 
 
 @pytest.fixture
-def fil() -> Iterator[FilHarness]:
-    harness = FilHarness(built("harness"), built("firmware"))
-    yield harness
-    harness.close()
+def fil() -> Iterator[Bench]:
+    bench = Bench()
+    yield bench
+    bench.close()
 
 
 def first_stop_after(motions: list[Motion], t_us: int) -> Motion:
     return next(m for m in motions if m.t_us > t_us and m.left == 0 and m.right == 0)
 
 
-def test_motor_watchdog_stops_the_motors_when_commands_stop(fil: FilHarness) -> None:
+def test_motor_watchdog_stops_the_motors_when_commands_stop(fil: Bench) -> None:
     policy = Policy(FORWARD)
     fil.open_host()
     for _ in range(5):
         assert fil.step(WORLD, policy).left == pytest.approx(500, abs=4)
     last = policy.answered[-1]
     silent = [fil.step(WORLD) for _ in range(5)]  # host there, not answering
-    stop = first_stop_after(fil.motions, last.device_time_us)
+    stop = first_stop_after(fil.of(Motion), last.device_time_us)
     assert WATCHDOG_US <= stop.t_us - last.device_time_us <= WATCHDOG_US + SWEEP_US
+    # On the pins, to the microsecond: 250 ms after the last command arrived
+    # (its delimiter through the UART), at the next pass of the 1 ms loop.
+    arrived = fil.of(Command)[-1].t_us + COMMAND_WIRE_US
+    assert WATCHDOG_US <= stop.t_us - arrived <= WATCHDOG_US + LOOP_TICK_US
     assert (silent[-1].left, silent[-1].right) == (0, 0)
     tripped = [m for m in fil.messages(DeviceStatus) if m.watchdog == 1]
     assert len(tripped) == 1 and tripped[0].fault_flags & 0x0001  # told at once, once
@@ -72,16 +80,16 @@ def test_motor_watchdog_stops_the_motors_when_the_host_dies_mid_run() -> None:
         return policy(message)
 
     def stopped() -> bool:
-        return any(m.left == 0 and m.right == 0 for m in fil.motions)
+        return any(m.left == 0 and m.right == 0 for m in fil.of(Motion))
 
-    with FilHarness(built("harness"), built("firmware"), mode="free", pace=1.0) as fil:
+    with Bench(mode="free", pace=1.0) as fil:
         fil.set_world(WORLD)
         fil.open_host()
-        fil.run_until(lambda: len(fil.motions) >= 8, reply, timeout_s=30)
+        fil.run_until(lambda: len(fil.of(Motion)) >= 8, reply, timeout_s=30)
         fil.close_host()  # killed: nobody has the port open any more
         fil.run_until(stopped, timeout_s=30)
-        stop = next(m for m in fil.motions if m.left == 0 and m.right == 0)
-        applied = [m for m in fil.motions if m.t_us < stop.t_us and m.left and m.right][-1]
+        stop = next(m for m in fil.of(Motion) if m.left == 0 and m.right == 0)
+        applied = [m for m in fil.of(Motion) if m.t_us < stop.t_us and m.left and m.right][-1]
         # The meter sees a change and a stop each within half a millisecond.
         assert WATCHDOG_US - 1_000 <= stop.t_us - applied.t_us <= WATCHDOG_US + SWEEP_US
         until = len(fil.periods) + 5
@@ -90,7 +98,7 @@ def test_motor_watchdog_stops_the_motors_when_the_host_dies_mid_run() -> None:
         assert (fil.periods[-1].left, fil.periods[-1].right) == (0, 0)
 
 
-def test_stop_is_applied_whatever_its_sequence_numbers(fil: FilHarness) -> None:
+def test_stop_is_applied_whatever_its_sequence_numbers(fil: Bench) -> None:
     policy = Policy(FORWARD)
     fil.open_host()
     for _ in range(3):
@@ -127,7 +135,7 @@ def test_stop_is_applied_whatever_its_sequence_numbers(fil: FilHarness) -> None:
 
 def test_hardware_watchdog_resets_a_stalled_main_loop() -> None:
     """Test build only (make STALL_TEST=1): a magic HEARTBEAT stalls the loop."""
-    with FilHarness(built("harness"), built("stall_firmware")) as fil:
+    with Bench(built("stall_firmware")) as fil:
         policy = Policy(FORWARD)
         fil.open_host()
         for _ in range(3):
@@ -142,13 +150,13 @@ def test_hardware_watchdog_resets_a_stalled_main_loop() -> None:
 
         fil.step(WORLD, stall)
         before = len(fil.received)
-        for _ in range(4):  # 128 ms to the reset, 50 ms to the greeting, a sweep
+        for _ in range(4):  # 128 ms to the reset and its greeting, then two sweeps
             fil.step(WORLD, policy)
-        (reset_us,) = fil.resets_us
+        (reset_us,) = [r.t_us for r in fil.of(Reset)]
         assert fil.periods[-1].resets == 1
         delay = reset_us - stalled[0].device_time_us
         assert HW_WATCHDOG_US[0] <= delay <= HW_WATCHDOG_US[1]
-        stop = first_stop_after(fil.motions, stalled[0].device_time_us)
+        stop = first_stop_after(fil.of(Motion), stalled[0].device_time_us)
         assert stop.t_us == reset_us  # the reset itself stops the motors
         # Rebooted: greeted afresh (counters from zero), sweeps from seq 0, and it obeys again.
         greeting, *rest = (r.message for r in fil.received[before:])
@@ -158,12 +166,12 @@ def test_hardware_watchdog_resets_a_stalled_main_loop() -> None:
         assert fil.periods[-1].left == pytest.approx(500, abs=4)
 
 
-def test_the_stall_trigger_is_not_in_the_normal_build(fil: FilHarness) -> None:
+def test_the_stall_trigger_is_not_in_the_normal_build(fil: Bench) -> None:
     fil.open_host()
     fil.step(
         WORLD, lambda m: encode(Heartbeat(STALL_MAGIC, seq=0)) if type(m) is SensorFrame else None
     )
     for _ in range(3):
         fil.step(WORLD)
-    assert fil.resets_us == [] and fil.periods[-1].resets == 0
+    assert fil.of(Reset) == [] and fil.periods[-1].resets == 0
     assert [m.seq for m in fil.messages(SensorFrame)] == [0, 1, 2, 3]

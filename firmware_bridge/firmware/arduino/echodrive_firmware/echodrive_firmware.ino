@@ -5,10 +5,11 @@
  * in firmware_bridge/firmware copies it into src/ next to this file (without
  * make: copy the .c and .h files of that src folder, all but main.c). Then
  * open this sketch, pick Tools > Board > Arduino Uno and upload. Wiring and
- * the rest: firmware_bridge/firmware/README.md.
+ * the rest: docs/firmware.md.
  *
- * The firmware owns UART0, Timer1, Timer2 and the pin-change interrupts:
- * do not use Serial, analogWrite, tone or Servo in this sketch.
+ * The firmware owns UART0, Timer1 (its clock and the motor PWM on D9/D10)
+ * and the pin-change interrupts: do not use Serial, analogWrite, tone or
+ * Servo in this sketch.
  */
 #include "src/app.h"
 
