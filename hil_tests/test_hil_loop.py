@@ -58,6 +58,30 @@ def test_no_faults_loses_nothing_and_matches_evaluate(
     assert s["f1"] == pytest.approx(ev["f1"], abs=0.01)
 
 
+@pytest.mark.parametrize(
+    ("link_kind", "model_fixture"),
+    [(LinkKind.SERIAL, "onnx_model"), (LinkKind.CAN_SLCAN, "table_model")],
+)
+def test_fault_free_steps_lose_no_exchange_and_trip_no_watchdog(
+    link_kind, model_fixture, request, tmp_path, needs_emulator
+):
+    """A run of N steps: N sweeps sent and received, none lost, no watchdog trip
+    on either side; the device obeys the runtime's exit STOP and sends no sweep
+    after the last step (nobody would answer it)."""
+    steps = 400
+    s = run_hil(
+        HilSpec(model=request.getfixturevalue(model_fixture), link_kind=link_kind, steps=steps),
+        tmp_path,
+    )
+    f = s["frames"]
+    assert f["sensor_sent_by_device"] == f["sensor_received_by_host"] == steps
+    assert (f["lost_exchanges"], f["sensor_lost"], f["sensor_corrupt_detected"]) == (0, 0, 0)
+    assert (s["watchdog_trips_host"], s["watchdog_trips_device"]) == (0, 0)
+    emu = json.loads((tmp_path / "emulator_summary.json").read_text())["frames"]
+    assert emu["commands_received"] == emu["commands_applied"] == steps + 1  # the exit STOP
+    assert (emu["world_steps"], emu["stale_commands"]) == (steps, 0)
+
+
 def test_hil_cli_prints_summary_json(onnx_model, tmp_path, needs_emulator):
     res = run_cli(
         "hil",

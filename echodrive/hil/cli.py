@@ -1,7 +1,8 @@
 """``echodrive hil`` and ``echodrive quickstart``: the whole loop as a user runs it.
 
-``hil`` runs the emulator and the on-car runtime as two processes over a pty
-(:mod:`echodrive.hil.run`) and prints their merged summary. ``quickstart``
+``hil`` runs the device (the emulator, or the firmware on simavr) and the
+on-car runtime as separate processes over a pty (:mod:`echodrive.hil.run`)
+and prints their merged summary. ``quickstart``
 trains MLP-SARSA on a short budget, exports it to ONNX and runs ``hil`` over
 serial. Only argparse and the settings load at import time.
 """
@@ -18,7 +19,7 @@ from pathlib import Path
 
 from echodrive.atomic import write_json_atomic
 from echodrive.errors import ConfigError, EchodriveError
-from echodrive.firmware_bridge.device.config import CLI_LINK_KINDS
+from echodrive.firmware_bridge.device.config import CLI_LINK_KINDS, DEVICES, Device
 
 
 def _table(rows: list[tuple[str, object]]) -> str:
@@ -51,9 +52,18 @@ def _num(x) -> str:
 
 
 def register(subparsers) -> None:
-    hil = subparsers.add_parser("hil", help="run emulator + runtime as two processes over a pty")
+    hil = subparsers.add_parser(
+        "hil", help="run the device (emulator or firmware on simavr) + runtime over a pty"
+    )
     hil.add_argument("--model", type=Path, required=True, help="policy.onnx or qtable.npz")
     hil.add_argument("--link-kind", choices=tuple(CLI_LINK_KINDS), default="serial")
+    hil.add_argument(
+        "--device",
+        choices=DEVICES,
+        default=Device.EMULATOR.value,
+        help="what plays the microcontroller: the Python emulator, or the real firmware "
+        "on simavr (serial only; built on first use)",
+    )
     hil.add_argument("--steps", type=int, default=2000, help="control cycles (default 2000)")
     hil.add_argument("--episodes", type=int, help="stop after K episodes instead")
     hil.add_argument("--faults", help="emulator fault spec, e.g. drop=0.001,flip=0.0001")
@@ -76,7 +86,8 @@ def register(subparsers) -> None:
 def hil_command(args: argparse.Namespace) -> int:
     from echodrive.hil.run import HilSpec, run_hil
 
-    spec = HilSpec(model=args.model, link_kind=CLI_LINK_KINDS[args.link_kind], steps=args.steps,
+    spec = HilSpec(model=args.model, link_kind=CLI_LINK_KINDS[args.link_kind],
+                   device=Device(args.device), steps=args.steps,
                    faults=args.faults, realtime=args.realtime, render=args.render, seed=args.seed,
                    episodes=args.episodes)  # fmt: skip
     with contextlib.ExitStack() as stack:
@@ -87,7 +98,8 @@ def hil_command(args: argparse.Namespace) -> int:
         if args.out is None:
             summary["workdir"] = None  # a temporary folder, removed on return
     if not args.json:
-        print(f"HIL over {args.link_kind} ({'realtime' if args.realtime else 'lockstep'}):")
+        mode = "realtime" if args.realtime else "lockstep"
+        print(f"HIL, {args.device} over {args.link_kind} ({mode}):")
         print(_table(_hil_rows(summary)))
     print(json.dumps(summary))
     return 0

@@ -1,14 +1,18 @@
-"""``echodrive hil`` as a function: the emulator and the runtime as two processes.
+"""``echodrive hil`` as a function: the device and the runtime as separate processes.
 
 :func:`run_hil` starts ``echodrive emulate`` (the microcontroller, its seven
-HC-SR04s and the motors) and ``echodrive run`` (the on-car runtime) joined by
-a pty, exactly as they would talk over USB serial or an slcan adapter, then
-merges their summaries (:func:`merge_summaries`). Both processes are always
-cleaned up, whatever goes wrong.
+HC-SR04s and the motors: the Python emulator, or with ``device`` firmware the
+real firmware on simavr, which starts its harness as a third process) and
+``echodrive run`` (the on-car runtime) joined by a pty, exactly as they would
+talk over USB serial or an slcan adapter, then merges their summaries
+(:func:`merge_summaries`). In lockstep the device gets the same step budget
+as the runtime, so it sends no sweep after the runtime's last cycle. Every
+process is always cleaned up, whatever goes wrong.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import sys
@@ -18,7 +22,7 @@ from pathlib import Path
 
 from echodrive.errors import ConfigError, EchodriveError
 from echodrive.firmware_bridge.device.announce import link_url
-from echodrive.firmware_bridge.device.config import CLI_LINK_KINDS, REPLY_TIMEOUT_S
+from echodrive.firmware_bridge.device.config import CLI_LINK_KINDS, REPLY_TIMEOUT_S, Device
 from echodrive.firmware_bridge.device.process import (
     STARTUP_TIMEOUT_S,
     read_announcement,
@@ -27,6 +31,12 @@ from echodrive.firmware_bridge.device.process import (
 from echodrive.firmware_bridge.wire import DEFAULT_BAUD, LinkKind
 
 __all__ = ["HilSpec", "cli_command", "merge_summaries", "run_hil"]
+
+LINGER_TIMEOUT_S = 2.0  # [s] a device whose step budget is spent exits this soon after the host
+#: [ms] lockstep reply timeout without faults: every answer comes, so the wait only
+#: has to outlast scheduling stalls of a loaded machine (with faults each lost
+#: exchange costs the device's own, shorter, default).
+FAULT_FREE_REPLY_TIMEOUT_MS = 250.0
 
 #: ``--link-kind`` word of ``echodrive emulate`` for each kind it offers.
 _CLI_WORD = {kind: word for word, kind in CLI_LINK_KINDS.items()}
@@ -38,6 +48,7 @@ class HilSpec:
 
     model: Path
     link_kind: LinkKind = LinkKind.SERIAL  # a kind of CLI_LINK_KINDS: a pty between processes
+    device: Device = Device.EMULATOR  # the Python emulator, or the firmware on simavr
     steps: int = 2000
     faults: str | None = None
     realtime: bool = False
@@ -45,8 +56,15 @@ class HilSpec:
     seed: int = 0
     episodes: int | None = None  # stop after K episodes instead of `steps`
     baud: int = DEFAULT_BAUD  # [bit/s]
-    reply_timeout_ms: float = REPLY_TIMEOUT_S * 1000.0  # [ms] lockstep: device waits per command
+    reply_timeout_ms: float | None = None  # [ms] lockstep: device waits per command; None: auto
     timeout_s: float = 600.0  # [s] wall-clock cap of the whole run
+
+    @property
+    def reply_timeout(self) -> float:
+        """[ms] the device's lockstep wait per answer: given, or by whether faults are injected."""
+        if self.reply_timeout_ms is not None:
+            return self.reply_timeout_ms
+        return REPLY_TIMEOUT_S * 1000.0 if self.faults else FAULT_FREE_REPLY_TIMEOUT_MS
 
 
 def cli_command(*args: str) -> list[str]:
@@ -79,17 +97,27 @@ def run_hil(spec: HilSpec, workdir: Path) -> dict:
         raise ConfigError(
             f"HIL runs over a pty: link kind {spec.link_kind.value} is not one of {kinds}"
         )
+    if spec.device is Device.FIRMWARE and (spec.link_kind is not LinkKind.SERIAL or spec.faults):
+        raise ConfigError(
+            "--device firmware speaks serial and takes no --faults (fault injection is an "
+            "emulator feature)"
+        )
     workdir.mkdir(parents=True, exist_ok=True)
     emu_sum, run_sum = workdir / "emulator_summary.json", workdir / "runtime_summary.json"
     telemetry = workdir / "telemetry.jsonl"
     for stale in (emu_sum, run_sum, telemetry):
         stale.unlink(missing_ok=True)
-    emu_cmd = cli_command("emulate", "--link-kind", _CLI_WORD[spec.link_kind], "--seed", str(spec.seed),
+    emu_cmd = cli_command("emulate", "--device", spec.device.value,
+                   "--link-kind", _CLI_WORD[spec.link_kind], "--seed", str(spec.seed),
                    "--mode", "realtime" if spec.realtime else "lockstep",
                    "--baud", str(spec.baud), "--summary", str(emu_sum),
-                   "--reply-timeout-ms", str(spec.reply_timeout_ms))  # fmt: skip
+                   "--reply-timeout-ms", str(spec.reply_timeout))  # fmt: skip
     if spec.episodes is not None:
         emu_cmd += ["--episodes", str(spec.episodes)]
+    elif not spec.realtime:
+        # The device's own budget: after the runtime's last cycle it sends no
+        # sweep nobody would answer, and it obeys the runtime's exit STOP.
+        emu_cmd += ["--steps", str(spec.steps)]
     if spec.faults:
         emu_cmd += ["--faults", spec.faults]
     if spec.render:
@@ -128,7 +156,14 @@ def _run_pair(spec: HilSpec, emu_cmd, run_cmd, emu_log, run_log) -> tuple[int | 
             if time.monotonic() > deadline:
                 raise EchodriveError(f"the HIL run did not finish within {spec.timeout_s:.0f} s")
             time.sleep(0.02)
-        return stop_process(run), stop_process(emu)
+        run_rc = stop_process(run)
+        if "--steps" in emu_cmd:
+            # Its budget spent, the device exits by itself once the runtime has
+            # closed the port; a signal then could only race that exit. (Faults
+            # can leave the budget unspent: then the signal ends it.)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                emu.wait(timeout=LINGER_TIMEOUT_S)
+        return run_rc, stop_process(emu)
     finally:
         stop_process(run)
         stop_process(emu)

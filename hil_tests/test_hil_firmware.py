@@ -1,0 +1,109 @@
+"""The real firmware in the loop: simavr runs it, the simulator is its world, and
+``echodrive run`` drives it over a pty, each a process of its own.
+
+Skipped, naming the apt packages, where avr-gcc or libsimavr are missing (CI
+installs them). The firmware is built once per session into the cache folder
+of ``firmware_bridge/device/fil_build.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from echodrive.firmware_bridge.device.announce import link_url
+from echodrive.firmware_bridge.device.config import Device
+from echodrive.firmware_bridge.device.fil_build import ToolchainError, build
+from echodrive.firmware_bridge.device.process import (
+    STARTUP_TIMEOUT_S,
+    read_announcement,
+    stop_process,
+)
+from echodrive.hil.run import HilSpec, run_hil
+
+SEED = 10_002  # its first episode ends in a crash within the run, so both kinds of end are seen
+STEPS = 300
+WATCHDOG_S = 0.250  # [s] the firmware's motor watchdog (docs/protocol.md)
+LOOP_TICK_S = 0.001  # [s] the firmware's main loop looks at least once per 1 ms tick
+
+
+@pytest.fixture(scope="session")
+def firmware_built(real_link):
+    if real_link is not None:
+        pytest.skip("runs the firmware on simavr, not on a real device")
+    try:
+        return build()
+    except ToolchainError as exc:
+        pytest.skip(str(exc))
+
+
+def _cycles(folder) -> list[tuple[int, tuple[int, ...], int]]:
+    """(seq, ranges_mm, action) of every cycle the runtime's telemetry recorded."""
+    records = (json.loads(line) for line in (folder / "telemetry.jsonl").open())
+    return [(r["seq"], tuple(r["ranges_mm"]), r["action"]) for r in records if r["type"] == "cycle"]
+
+
+def test_firmware_lockstep_gives_the_emulators_episodes_exactly(
+    firmware_built, onnx_model, tmp_path
+):
+    """Same model, seed and steps: the firmware on simavr and the Python emulator
+    produce the same sweeps, the same actions and the same episodes, exactly."""
+    runs = {}
+    for device in (Device.FIRMWARE, Device.EMULATOR):
+        out = tmp_path / device.value
+        s = run_hil(HilSpec(model=onnx_model, device=device, seed=SEED, steps=STEPS), out)
+        f = s["frames"]
+        trips = json.loads((out / "runtime_summary.json").read_text())["watchdog_trips"]
+        assert (s["watchdog_trips_host"], s["watchdog_trips_device"]) == (0, 0), (device, trips)
+        assert s["steps"] == STEPS
+        assert f["sensor_sent_by_device"] == f["sensor_received_by_host"] == STEPS, device
+        assert f["lost_exchanges"] == 0 and f["sensor_lost"] == 0, device
+        assert f["sensor_corrupt_detected"] == 0 and f["commands_bad_at_device"] == 0, device
+        assert f["commands_received_by_device"] == STEPS + 1, device  # and the exit STOP
+        emu = json.loads((out / "emulator_summary.json").read_text())
+        runs[device] = (emu["episodes"], _cycles(out))
+    (fw_episodes, fw_cycles), (emu_episodes, emu_cycles) = runs.values()
+    assert len(fw_cycles) == STEPS and fw_cycles == emu_cycles  # sweep for sweep, action for action
+    assert fw_episodes == emu_episodes and fw_episodes[0]["outcome"] == "FN"
+
+
+def test_sigkill_of_the_runtime_firmware_watchdog_stops_the_motors(
+    firmware_built, onnx_model, tmp_path
+):
+    summary = tmp_path / "firmware.json"
+    emu = subprocess.Popen(
+        [sys.executable, "-m", "echodrive", "emulate", "--device", "firmware", "--seed", "3",
+         "--steps", "2000", "--build-dir", str(firmware_built.folder), "--summary", str(summary)],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+    )  # fmt: skip
+    run = None
+    try:
+        url = link_url(read_announcement(emu, STARTUP_TIMEOUT_S))
+        run = subprocess.Popen(
+            [sys.executable, "-m", "echodrive", "run", "--model", str(onnx_model), "--link", url],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        time.sleep(3.0)  # start-up, then a few hundred lockstep cycles
+        assert run.poll() is None and emu.poll() is None, "a process ended on its own"
+        run.send_signal(signal.SIGKILL)
+        run.wait(timeout=10)
+        assert emu.wait(timeout=60) == 0  # the rest of its steps, host gone: it exits by itself
+    finally:
+        stop_process(run)
+        stop_process(emu)
+        emu.stdout.close()
+    s = json.loads(summary.read_text())
+    assert s["frames"]["commands_received"] > 20  # it really was driving
+    (trip,) = s["watchdog"]["trips"]
+    # Simulated time: the motors stop 250 ms after the last command arrived, at
+    # the loop pass that sees it (one 1 ms tick at most). On the pins that is
+    # exact; when the last command was a STOP the pins show nothing and the
+    # trip's status frame times it, up to one sensor frame (2.7 ms) late.
+    slack = 0.0002 if trip["seen_on"] == "pins" else 0.003
+    assert WATCHDOG_S <= trip["latency_s"] <= WATCHDOG_S + LOOP_TICK_S + slack, trip
+    assert s["watchdog"]["state"] == "TRIPPED" and s["frames"]["world_steps"] == 2000
