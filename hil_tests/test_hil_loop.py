@@ -109,6 +109,15 @@ def test_hil_cli_prints_summary_json(onnx_model, tmp_path, needs_emulator):
         assert key in s
 
 
+def test_hil_cli_prints_a_table_without_json(onnx_model, tmp_path, needs_emulator):
+    res = run_cli("hil", "--model", onnx_model, "--steps", 50, "--out", tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    lines = res.stdout.strip().splitlines()
+    assert lines[0] == "HIL, emulator over serial (lockstep):"
+    assert any(line.split() == ["sensor", "frames", "sent/received", "50/50"] for line in lines)
+    assert not any(line.lstrip().startswith("{") for line in lines)  # no JSON without --json
+
+
 def test_hil_cli_bad_model_exits_2(tmp_path):
     res = run_cli("hil", "--model", tmp_path / "missing.onnx", "--steps", 10)
     assert res.returncode == 2 and "missing.onnx" in res.stderr and "Traceback" not in res.stderr

@@ -39,12 +39,31 @@ def _hil_rows(s: dict) -> list[tuple[str, object]]:
             f"{f['sensor_sent_by_device']}/{f['sensor_received_by_host']}",
         ),
         ("frames lost / corrupt", f"{f['sensor_lost']} / {f['sensor_corrupt_detected']}"),
+        *_unreceived_note(f),
         ("watchdog trips host/device", f"{s['watchdog_trips_host']}/{s['watchdog_trips_device']}"),
         (
             "cycle latency p50/p99 [us]",
             f"{_num(s['latency_us_p50'])} / {_num(s['latency_us_p99'])}",
         ),
     ]
+
+
+def _unreceived_note(f: dict) -> list[tuple[str, object]]:
+    """A row saying why sent and received differ, if they do.
+
+    "frames lost" counts the gaps the host saw in the sequence numbers of the
+    frames it received; a frame sent after the host's last one (in flight as
+    the runtime stopped) or rejected as corrupt is no gap.
+    """
+    sent, received = f["sensor_sent_by_device"], f["sensor_received_by_host"]
+    if sent is None or sent == received:
+        return []
+    missing = sent - received
+    explained = f["sensor_lost"] + f["sensor_corrupt_detected"]
+    why = f"{f['sensor_lost']} seen missing in seq, {f['sensor_corrupt_detected']} corrupt"
+    if missing > explained:
+        why += f", {missing - explained} sent after the host's last frame (in flight at its exit)"
+    return [("  sent, not received", f"{missing}: {why}")]
 
 
 def _num(x) -> str:
@@ -71,7 +90,9 @@ def register(subparsers) -> None:
     hil.add_argument("--render", action="store_true", help="draw the emulated world")
     hil.add_argument("--seed", type=int, default=0, help="first episode seed (default 0)")
     hil.add_argument("--out", type=Path, help="folder for summaries and telemetry (default: temp)")
-    hil.add_argument("--json", action="store_true", help="print only the JSON summary")
+    hil.add_argument(
+        "--json", action="store_true", help="print the summary as one JSON line (default: a table)"
+    )
     hil.set_defaults(func=hil_command)
     qs = subparsers.add_parser(
         "quickstart", help="train MLP-SARSA briefly, export to ONNX, run HIL"
@@ -97,11 +118,14 @@ def hil_command(args: argparse.Namespace) -> int:
         summary = run_hil(spec, workdir)
         if args.out is None:
             summary["workdir"] = None  # a temporary folder, removed on return
-    if not args.json:
-        mode = "realtime" if args.realtime else "lockstep"
-        print(f"HIL, {args.device} over {args.link_kind} ({mode}):")
-        print(_table(_hil_rows(summary)))
-    print(json.dumps(summary))
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    mode = "realtime" if args.realtime else "lockstep"
+    print(f"HIL, {args.device} over {args.link_kind} ({mode}):")
+    print(_table(_hil_rows(summary)))
+    if args.out is not None:
+        print(f"summaries and telemetry in {args.out}")
     return 0
 
 

@@ -23,6 +23,7 @@ from pathlib import Path
 from echodrive.errors import ConfigError, EchodriveError
 from echodrive.firmware_bridge.device.announce import link_url
 from echodrive.firmware_bridge.device.config import CLI_LINK_KINDS, REPLY_TIMEOUT_S, Device
+from echodrive.firmware_bridge.device.fault_spec import parse_fault_spec
 from echodrive.firmware_bridge.device.process import (
     STARTUP_TIMEOUT_S,
     read_announcement,
@@ -92,6 +93,12 @@ def run_hil(spec: HilSpec, workdir: Path) -> dict:
         raise ConfigError(f"--model {spec.model}: no such file")
     if spec.steps < 1:
         raise ConfigError(f"--steps must be >= 1, got {spec.steps}")
+    if spec.episodes is not None and spec.episodes < 1:
+        raise ConfigError(f"--episodes must be >= 1, got {spec.episodes}")
+    try:  # the device would refuse it too, but only after it started
+        parse_fault_spec(spec.faults)
+    except ConfigError as exc:
+        raise ConfigError(f"--faults {spec.faults}: {exc}") from None
     if spec.link_kind not in _CLI_WORD:
         kinds = ", ".join(k.value for k in _CLI_WORD)
         raise ConfigError(
