@@ -25,6 +25,7 @@ from typing import ClassVar
 from echodrive.errors import ConfigError, LinkError, ProtocolError
 from echodrive.firmware_bridge.codec.counters import DecoderCounters
 from echodrive.firmware_bridge.fields import SEQ_MODULO
+from echodrive.firmware_bridge.host.access import permission_advice, port_access
 from echodrive.firmware_bridge.host.url import LinkUrl, parse_link_url
 from echodrive.firmware_bridge.messages import (
     DeviceStatus,
@@ -70,28 +71,57 @@ def _find_errno(exc: BaseException | None) -> int | None:
     return None
 
 
+_BUSY = "it is busy: another program has it open; close it (fuser -v PATH shows which)"
+#: What to do about an open failure, by errno. Permission errors on a device
+#: file are examined instead (:mod:`.access`); this is their advice when the
+#: file cannot be examined.
 _OPEN_ADVICE = {
     errno.ENOENT: "it does not exist: is the device plugged in and the path right? "
     "(ls /dev/serial/by-id/ lists USB serial ports)",
-    errno.EACCES: "permission denied: add your user to the dialout group "
+    errno.EACCES: "permission denied: the user needs the port's group, usually dialout "
     "(sudo usermod -aG dialout $USER, then log in again)",
-    errno.EPERM: "permission denied: add your user to the dialout group "
+    errno.EPERM: "permission denied: the user needs the port's group, usually dialout "
     "(sudo usermod -aG dialout $USER, then log in again)",
-    errno.EBUSY: "it is busy: another program has it open; close it (fuser -v PATH shows which)",
-    errno.EAGAIN: "it is busy: another program has it open; close it (fuser -v PATH shows which)",
+    errno.EBUSY: _BUSY,
+    errno.EAGAIN: _BUSY,
     errno.ENODEV: "no such network interface: bring it up with "
     "sudo ip link set CHANNEL up type can bitrate 500000 "
-    "(a Pi MCP2515 HAT also needs dtoverlay=mcp2515-can0 in /boot/config.txt)",
+    "(a Pi MCP2515 HAT also needs dtoverlay=mcp2515-can0 in /boot/firmware/config.txt)",
     errno.ENXIO: "no such device: is it plugged in?",
     errno.EAFNOSUPPORT: "this kernel has no SocketCAN support: sudo modprobe can can-raw, "
     "or use a USB adapter with can:slcan:/dev/ttyACM0",
 }
+#: The Raspberry Pi's GPIO UART: /dev/serial0 is a link to ttyS0 or ttyAMA0,
+#: there only while the UART is enabled, and the mini UART's ttyS0 answers
+#: ENODEV while it is disabled.
+_PI_UART_HINT = (
+    "on a Raspberry Pi the GPIO UART needs enable_uart=1 in /boot/firmware/config.txt "
+    "(/boot/config.txt on older images; raspi-config -> Interface Options -> Serial Port "
+    "-> login shell: No, serial port hardware: Yes), then a reboot"
+)
+_PI_UARTS = ("/dev/serial0", "/dev/serial1", "/dev/ttyS0", "/dev/ttyAMA0")
+_DEVICE_FILE_KINDS = (LinkKind.SERIAL, LinkKind.CAN_SLCAN)
+
+
+def _advice(url: LinkUrl, number: int, exc: BaseException) -> str:
+    """What to do about ``url`` failing to open with ``number``."""
+    device_file = url.kind in _DEVICE_FILE_KINDS
+    if device_file and number in (errno.EACCES, errno.EPERM):
+        access = port_access(url.channel)
+        if access is not None:
+            return permission_advice(number, access)
+    if device_file and number == errno.ENODEV:
+        return f"no device answers behind {url.channel}: is it plugged in? {_PI_UART_HINT}"
+    advice = _OPEN_ADVICE.get(number, f"{exc}")
+    if device_file and number == errno.ENOENT and url.channel in _PI_UARTS:
+        advice = f"it does not exist: {_PI_UART_HINT}"
+    return advice
 
 
 def open_error(url: LinkUrl, exc: BaseException) -> LinkError:
     """A LinkError for a port that failed to open, saying what to do about it."""
     number = _find_errno(exc)
-    advice = _OPEN_ADVICE.get(number, f"{exc}") if number is not None else f"{exc}"
+    advice = _advice(url, number, exc) if number is not None else f"{exc}"
     advice = advice.replace("PATH", url.channel).replace("CHANNEL", url.channel)
     return LinkError(f"cannot open {url.text}: {advice}")
 
