@@ -19,7 +19,11 @@ array with one entry per environment (``UrbanVectorEnv``):
   (int8 codes in the vector env): ``NONE`` (0), ``OBSTACLE`` (1, a vehicle
   or a walker) or ``BORDER`` (2); ``Collision(code).kind`` is ``None``,
   ``"obstacle"`` or ``"border"``;
-- ``"distance_m"``: distance driven in this episode [m];
+- ``"distance_m"``: distance driven in this episode [m] (the odometer);
+- ``"progress_m"``: this step's progress [m]: the displacement's component
+  along the tangent of the nearest lane route, negative against it
+  (``sim/progress.py``); 0 on a reset;
+- ``"episode_progress_m"``: the sum of ``progress_m`` over this episode [m];
 - ``"step"``: steps taken in this episode.
 
 After a step that ends an episode these describe the finished episode, also
@@ -169,6 +173,8 @@ class UrbanEnv(gym.Env):
         return {
             "collision": self._last_collision,
             "distance_m": float(self.world.dist[0]),
+            "progress_m": float(self.world.step_progress[0]),
+            "episode_progress_m": float(self.world.progress[0]),
             "step": int(self.world.steps[0]),
         }
 
@@ -252,6 +258,8 @@ class UrbanVectorEnv(gym.vector.VectorEnv):
         info = {
             "collision": np.zeros(n, dtype=np.int8),
             "distance_m": np.zeros(n),
+            "progress_m": np.zeros(n),
+            "episode_progress_m": np.zeros(n),
             "step": np.zeros(n, dtype=np.int64),
         }
         return self.world.obs.copy(), info
@@ -275,6 +283,8 @@ class UrbanVectorEnv(gym.vector.VectorEnv):
         info = {
             "collision": w.collision.copy(),
             "distance_m": w.ep_dist.copy(),
+            "progress_m": w.step_progress.copy(),
+            "episode_progress_m": w.ep_progress.copy(),
             "step": w.ep_steps.copy(),
         }
         if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP:

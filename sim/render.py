@@ -87,7 +87,7 @@ class Renderer:
         for x, y in world.vehicle_xy[i]:
             pygame.draw.circle(s, VEHICLE, self._px(x, y), vehicle_px)
         walker_px = max(4, int(cfg.orange_radius_m * self.scale))
-        for x, y, _h, _v in world.walkers[i]:
+        for x, y in world.walkers[i, :, :2]:
             pygame.draw.circle(s, WALKER, self._px(x, y), walker_px)
         x, y, h = world.ego[i]
         for a, r in zip(sensor_angles_rad(), ranges, strict=True):

@@ -56,7 +56,8 @@ class FinishedEpisode:
     env: int  # row of the batch it ran in
     collision: Collision
     steps: int
-    distance_m: float  # [m]
+    distance_m: float  # [m] odometer
+    progress_m: float  # [m] along the lanes' direction (``sim/progress.py``)
 
     @property
     def outcome(self) -> Outcome:
@@ -105,6 +106,7 @@ class Rollout:
                     Collision(int(info["collision"][i])),
                     int(info["step"][i]),
                     float(info["distance_m"][i]),
+                    float(info["episode_progress_m"][i]),
                 )
 
     def close(self) -> None:
@@ -124,7 +126,8 @@ class EpisodeOutcomes:
     seeds: np.ndarray
     collision: np.ndarray  # int8 Collision codes: 0 none, 1 obstacle, 2 border
     steps: np.ndarray
-    distance_m: np.ndarray  # [m]
+    distance_m: np.ndarray  # [m] odometer
+    progress_m: np.ndarray  # [m] along the lanes' direction (``sim/progress.py``)
 
     @property
     def crash_rate(self) -> float:
@@ -149,17 +152,20 @@ def run_episodes(
     *,
     max_steps: int | None = None,
     stop_at_m: float | None = None,
+    stop_at_progress_m: float | None = None,
 ) -> EpisodeOutcomes:
-    """One episode per seed until it crashes, reaches ``max_steps`` or drives ``stop_at_m``.
+    """One episode per seed until it crashes, reaches ``max_steps``, drives ``stop_at_m``
+    [m] on the odometer or makes ``stop_at_progress_m`` [m] of progress.
 
-    An episode stopped at ``stop_at_m`` [m] records the collision of that
-    step (usually none), its steps and its distance.
+    An episode stopped at either cap records the collision of that step
+    (usually none), its steps, its distance and its progress.
     """
     seeds = np.asarray(list(seeds), dtype=np.int64)
     n = len(seeds)
     collision = np.zeros(n, dtype=np.int8)
     steps = np.zeros(n, dtype=np.int64)
     dist = np.zeros(n)
+    progress = np.zeros(n)
     running = np.ones(n, dtype=bool)
     with Rollout(policy, n, scenario, seed=seeds.tolist(), max_steps=max_steps) as rollout:
         while running.any():
@@ -167,9 +173,12 @@ def run_episodes(
             ended = step.done
             if stop_at_m is not None:
                 ended = ended | (step.info["distance_m"] >= stop_at_m)
+            if stop_at_progress_m is not None:
+                ended = ended | (step.info["episode_progress_m"] >= stop_at_progress_m)
             rows = ended & running
             collision[rows] = step.info["collision"][rows]
             steps[rows] = step.info["step"][rows]
             dist[rows] = step.info["distance_m"][rows]
+            progress[rows] = step.info["episode_progress_m"][rows]
             running &= ~rows
-    return EpisodeOutcomes(seeds, collision, steps, dist)
+    return EpisodeOutcomes(seeds, collision, steps, dist, progress)

@@ -15,12 +15,15 @@ ray caster only looks at a handful of segments.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from echodrive.layout import RANGE_MAX_M
+from echodrive.sim.lanegrid import LANE_CELL_M, grid_cells, nearest_segments
+from echodrive.sim.progress import lane_tangent_table
 from echodrive.sim.scenario import ScenarioConfig
 
 GRID_CELL_M = 2.0  # [m] side of one culling cell
@@ -40,6 +43,14 @@ class WorldGeometry:
     route_cum: np.ndarray  # (P,) float64 [m] arc length at each point within its route
     route_start: np.ndarray  # (R + 1,) int64 offsets of each route's points
     route_length: np.ndarray  # (R,) float64 [m]
+    merge_xy: np.ndarray  # (M, 2) float64 [m] where a route joins another's lane
+    merge_minor: np.ndarray  # (M,) int64 the joining route, which yields there
+    merge_pass_s: np.ndarray  # (R, M) float64 [m] arc length of each route at each merge, or -1
+    route_merges: np.ndarray  # (R, K) int64 the merges each route joins at, -1 padded
+    lane_origin: np.ndarray  # (2,) float64 [m] lower-left corner of the lane grid (lanegrid.py)
+    lane_shape: np.ndarray  # (2,) int64 cells along x, y
+    lane_tangent: np.ndarray  # (nx*ny, 2) float64 unit tangent of the nearest route per cell
+    route_cell_segment: np.ndarray  # (R, nx*ny) int32 each route's nearest segment, -1 if far
 
 
 def _arc(radius: float, a0: float, a1: float, step_deg: float) -> list[tuple[float, float]]:
@@ -106,6 +117,93 @@ def lane_routes(cfg: ScenarioConfig) -> list[np.ndarray]:
     return [np.asarray(r, dtype=np.float64) for r in routes]
 
 
+_ON_LANE_M = 0.05  # [m] a point this close to a route lies on it (chords of arcs differ by mm)
+_PROBE_M = 0.5  # [m] how far before and after a vertex the merge test looks
+
+
+def _on_route(route: np.ndarray, p: np.ndarray) -> tuple[bool, float, np.ndarray]:
+    """(on it?, arc length, unit tangent) of the point of closed ``route`` nearest to ``p``."""
+    a, b = route, np.roll(route, -1, axis=0)
+    e = b - a
+    ll = (e * e).sum(axis=1)
+    t = np.clip(((p - a) * e).sum(axis=1) / ll, 0.0, 1.0)
+    d = np.hypot(*(a + t[:, None] * e - p).T)
+    k = int(d.argmin())
+    seg_len = np.sqrt(ll)
+    s = float(seg_len[:k].sum() + t[k] * seg_len[k])
+    return bool(d[k] < _ON_LANE_M), s, e[k] / seg_len[k]
+
+
+def merge_points(routes: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where a route joins a lane another route was already on: ``(xy, minor, pass_s)``.
+
+    Route r joins route q at its vertex P when P and the point just after it lie
+    on q, running q's way, and the point just before it does not: the end of a
+    roundabout entry, an arm's lane turning onto the ring. ``pass_s[q, m]`` is
+    route q's arc length at merge m (-1 where q does not pass it); for the
+    joining route it is the arc length of the vertex.
+    """
+    xy, minor = [], []
+    for r, route in enumerate(routes):
+        n = len(route)
+        for k in range(n):
+            p, prev, nxt = route[k], route[k - 1], route[(k + 1) % n]
+            d_in = (p - prev) / np.hypot(*(p - prev))
+            d_out = (nxt - p) / np.hypot(*(nxt - p))
+            for q, other in enumerate(routes):
+                if q == r:
+                    continue
+                on, _s, tangent = _on_route(other, p + _PROBE_M * d_out)
+                if not on or tangent @ d_out < 0.99 or not _on_route(other, p)[0]:
+                    continue
+                if _on_route(other, p - _PROBE_M * d_in)[0]:
+                    continue  # already on q's lane before P: a shared stretch, not a merge
+                xy.append(p)
+                minor.append(r)
+                break
+    pass_s = np.full((len(routes), len(xy)), -1.0)
+    for m, p in enumerate(xy):
+        for q, other in enumerate(routes):
+            on, s, _t = _on_route(other, p)
+            if on:
+                pass_s[q, m] = s
+    return (
+        np.asarray(xy, dtype=np.float64).reshape(-1, 2),
+        np.asarray(minor, dtype=np.int64),
+        pass_s,
+    )
+
+
+def route_cell_segments(cfg: ScenarioConfig, routes: list[np.ndarray]) -> np.ndarray:
+    """Per route and lane-grid cell, the route's segment nearest to the cell's centre.
+
+    -1 where the route is farther than any obstacle in its path can be (the
+    path half-width, the largest disc and the cell's half-diagonal): a point
+    in such a cell is in no vehicle's path on that route.
+    """
+    _origin, _shape, q = grid_cells(cfg.map_half_size_m)
+    reach = (
+        cfg.path_half_width_m
+        + max(cfg.ego_radius_m, cfg.red_radius_m, cfg.orange_radius_m)
+        + LANE_CELL_M * math.sqrt(0.5)
+        + 0.05
+    )
+    table = np.full((len(routes), len(q)), -1, dtype=np.int32)
+    for r, route in enumerate(routes):
+        which, dist = nearest_segments(q, route, np.roll(route, -1, axis=0))
+        table[r] = np.where(dist < reach, which, -1)
+    return table
+
+
+def _route_merges(minor: np.ndarray, num_routes: int) -> np.ndarray:
+    count = max([int((minor == r).sum()) for r in range(num_routes)] + [1])
+    out = np.full((num_routes, count), -1, dtype=np.int64)
+    for r in range(num_routes):
+        ms = np.flatnonzero(minor == r)
+        out[r, : len(ms)] = ms
+    return out
+
+
 def _point_segment_distance(px: float, py: float, seg: np.ndarray) -> float:
     x1, y1, x2, y2 = seg
     dx, dy = x2 - x1, y2 - y1
@@ -135,18 +233,29 @@ def _build_grid(cfg: ScenarioConfig, segments: np.ndarray):
     )
 
 
+@functools.lru_cache(maxsize=16)
 def build_world(cfg: ScenarioConfig) -> WorldGeometry:
-    """Everything static about ``cfg``'s world, as arrays for the kernels."""
+    """Everything static about ``cfg``'s world, as arrays for the kernels.
+
+    Cached per scenario: every world of a scenario shares these arrays, and
+    nothing writes them.
+    """
     segments = border_segments(cfg)
     origin, shape, cell_start, cell_items = _build_grid(cfg, segments)
     pts, cum, start, length = [], [], [0], []
-    for route in lane_routes(cfg):
+    routes = lane_routes(cfg)
+    merge_xy, merge_minor, merge_pass_s = merge_points(routes)
+    for route in routes:
         closed = np.vstack([route, route[:1]])
         seg_len = np.hypot(*np.diff(closed, axis=0).T)
         pts.append(closed)
         cum.append(np.concatenate([[0.0], np.cumsum(seg_len)]))
         start.append(start[-1] + len(closed))
         length.append(seg_len.sum())
+    route_points, route_start = np.vstack(pts), np.asarray(start, dtype=np.int64)
+    lane_origin, lane_shape, lane_tangent = lane_tangent_table(
+        cfg.map_half_size_m, route_points, route_start
+    )
     return WorldGeometry(
         segments=segments,
         circles=np.array([[0.0, 0.0, cfg.island_radius_m]], dtype=np.float64),
@@ -154,8 +263,16 @@ def build_world(cfg: ScenarioConfig) -> WorldGeometry:
         grid_shape=shape,
         cell_start=cell_start,
         cell_items=cell_items,
-        route_points=np.vstack(pts),
+        route_points=route_points,
         route_cum=np.concatenate(cum),
-        route_start=np.asarray(start, dtype=np.int64),
+        route_start=route_start,
         route_length=np.asarray(length, dtype=np.float64),
+        merge_xy=merge_xy,
+        merge_minor=merge_minor,
+        merge_pass_s=merge_pass_s,
+        route_merges=_route_merges(merge_minor, len(routes)),
+        lane_origin=lane_origin,
+        lane_shape=lane_shape,
+        lane_tangent=lane_tangent,
+        route_cell_segment=route_cell_segments(cfg, routes),
     )

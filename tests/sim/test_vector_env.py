@@ -35,7 +35,7 @@ def test_batch_equals_single_envs_over_several_episodes(num_envs):
         for t, a in enumerate(acts[:, i]):
             obs, r, te, tr, info = env.step(int(a))
             assert r == vinfo[t][0][i] and te == vinfo[t][1][i] and tr == vinfo[t][2][i]
-            for key in ("collision", "distance_m", "step"):  # the same info keys, per row
+            for key in ("collision", "distance_m", "progress_m", "episode_progress_m", "step"):
                 assert info[key] == vinfo[t][3][key][i], key
             if te or tr:
                 episodes += 1
@@ -81,7 +81,7 @@ def test_bad_batch_actions(bad):
 
 def test_reset_info_has_the_step_keys():
     _obs, info = UrbanVectorEnv(3).reset(seed=0)
-    assert set(info) == {"collision", "distance_m", "step"}
+    assert set(info) == {"collision", "distance_m", "progress_m", "episode_progress_m", "step"}
     assert all(len(v) == 3 and not v.any() for v in info.values())
 
 
