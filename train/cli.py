@@ -244,12 +244,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         return 0
     line = (
         f"{result['policy']} on {len(seeds)} seeds ({args.seeds}): F1 {result['f1']:.4f} "
-        f"(TP {result['tp']} FP {result['fp']} FN {result['fn']}), "
-        f"{result['km_driven']:.2f} km"
+        f"(TP {result['tp']} FP {result['fp']} FN {result['fn']}), F1 with progress "
+        f"{result['progress']['f1']:.4f} (NP {result['progress']['np']}), "
+        f"{result['progress_km']:.2f} km of progress in {result['km_driven']:.2f} km driven"
     )
-    if result["collisions_per_km"] is not None:
-        line += f", {result['collisions_per_km']:.3f} collisions/km"
-    if "collision_free_km_median" in result:
-        line += f", median collision-free distance {result['collision_free_km_median']:.2f} km"
+    free = result.get("free_drive")
+    if free is not None:
+        line += (
+            f"; continuing drives: median collision-free progress "
+            f"{free['progress_km_median']:.2f} km (odometer {free['odometer_km_median']:.2f} km)"
+        )
+        if free["collisions_per_progress_km"] is not None:
+            line += f", {free['collisions_per_progress_km']:.3f} collisions per km of progress"
     print(line)
     return 0

@@ -12,11 +12,15 @@ the learner registry (``learners/__init__.py``).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
+import numpy as np
+
 from echodrive.deploy.discretize import validate_edges
 from echodrive.errors import ConfigError
+from echodrive.layout import SENSOR_ANGLES_DEG
 
 PRESETS: tuple[str, ...] = ("default", "paper")
 #: The paper's training budget: 17,500 iterations, one episode each (Table 1).
@@ -53,6 +57,64 @@ class EpsilonSchedule:
             raise ConfigError(f"epsilon decay_episodes must be >= 0, got {self.decay_episodes}")
 
 
+#: Indices of the sensors within +-30 degrees of the heading (-30, 0, +30).
+FRONT_SENSORS: tuple[int, ...] = tuple(
+    i for i, a in enumerate(SENSOR_ANGLES_DEG) if abs(a) <= 30.0
+)
+
+
+@dataclass(frozen=True)
+class RewardShaping:
+    """Terms the learners add to the scenario's reward; beyond the paper.
+
+    The paper rewards +5 per step alive and -500 per crash (Section III-A,
+    the scenario's ``reward_step`` and ``reward_crash``). In a world whose
+    traffic yields, that pays a parked car as well as a driving one, so the
+    default adds a term for progress along the lanes (``info["progress_m"]``,
+    negative against a lane's direction). ``--preset paper`` adds nothing.
+    """
+
+    progress_per_m: float = 0.0  # [reward / m] of progress along the lane this step
+    step: float = 0.0  # [reward / step] added to every step (negative: a cost of time)
+    #: A cost for coming close ahead: ``near_per_m * (near_m - r)`` for the
+    #: nearest reading ``r`` [m] of the sensors within +-30 degrees of the heading
+    #: (``FRONT_SENSORS``) below ``near_m`` after the step, so near misses teach
+    #: what only crashes would otherwise. The side sensors are left out: a car
+    #: keeping its lane has the border 0.8 m off its -75 degree sensor.
+    near_m: float = 0.0  # [m]
+    near_per_m: float = 0.0  # [reward / m]
+
+    @property
+    def uses_ranges(self) -> bool:
+        return self.near_m > 0.0 and self.near_per_m != 0.0
+
+    def shaped(
+        self, reward: np.ndarray, progress_m: np.ndarray, ranges_m: np.ndarray | None
+    ) -> np.ndarray:
+        """The learner's reward for one vector step; ``ranges_m`` are the readings it led to."""
+        out = reward
+        if self.progress_per_m != 0.0 or self.step != 0.0:
+            out = out + self.step + self.progress_per_m * np.asarray(progress_m)
+        if self.uses_ranges and ranges_m is not None:
+            nearest = np.asarray(ranges_m)[:, FRONT_SENSORS].min(axis=1)
+            out = out - self.near_per_m * np.maximum(0.0, self.near_m - nearest)
+        return out
+
+    def validate(self) -> None:
+        for name in ("progress_per_m", "step", "near_m", "near_per_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and abs(v) <= 1e4):
+                raise ConfigError(
+                    f"reward {name} must be a finite number in [-1e4, 1e4], got {v!r}"
+                )
+        if self.near_m < 0.0:
+            raise ConfigError(f"reward near_m must be >= 0, got {self.near_m}")
+
+
+#: No shaping: the paper's reward exactly.
+PAPER_REWARD = RewardShaping()
+
+
 #: Tabular bin edges [m] from the car's body: "danger" below 0.3 m (one 0.28 m
 #: step of FORWARD from contact), "near" below 0.8 m (about three steps),
 #: "mid" below 1.6 m, "far" beyond. Measured: this split learned faster than
@@ -73,12 +135,16 @@ class TabularHyperparameters:
     num_envs: int = 128  # parallel episodes in the vector env
     #: Bin edges [m]; (len + 1) ** 7 states (4 bins -> 16,384 table rows).
     bin_edges_m: tuple[float, ...] = TABULAR_BIN_EDGES_M
+    reward: RewardShaping = PAPER_REWARD
+    #: Initial Q of FORWARD, LEFT and RIGHT; STOP starts at 0 (see ``INITIAL_Q_MOVE``).
+    initial_q_move: float = 0.0  # [reward units]
 
     def validate(self) -> None:
         _check_unit("learning_rate", self.learning_rate)
         _check_unit("discount", self.discount)
         _check_positive("num_envs", self.num_envs)
         self.epsilon.validate()
+        self.reward.validate()
         validate_edges(self.bin_edges_m)
 
     def run_config_fields(self) -> dict[str, Any]:
@@ -109,8 +175,13 @@ class MlpHyperparameters:
     hidden: int = 256  # Table 2
     batch_size: int = 64  # Table 2
     buffer_size: int = 10_000  # Table 2, transitions
+    #: Crashes are kept apart in a buffer of their own, and this share of every
+    #: minibatch is drawn from it (0: plain uniform replay, as Table 2).
+    crash_fraction: float = 0.0
+    crash_buffer_size: int = 10_000  # [transitions]
     learning_starts: int = 1_000  # [transitions] before the first gradient step
-    train_every: int = 1  # [vector steps] between gradient steps
+    train_every: int = 1  # [vector steps] between rounds of gradient steps
+    gradient_steps: int = 1  # gradient steps per round
     target_update_every: int = 250  # [gradient steps] between target-network copies
     #: "mse" (Section II-B) or "huber" (quadratic within 1 Q-unit of 100, i.e.
     #: 100 reward units, linear beyond, so rare -500 surprises do not swamp a step).
@@ -122,18 +193,27 @@ class MlpHyperparameters:
     lr_anneal: bool = True
     lr_floor: float = 0.05
     torch_threads: int = 1
+    reward: RewardShaping = PAPER_REWARD
+    #: Initial Q of FORWARD, LEFT and RIGHT (the output biases); STOP starts at 0.
+    initial_q_move: float = 0.0  # [reward units]
+    #: Factor on the last layer's initial weights: small, so the biases' prior
+    #: decides the first actions rather than the random weights.
+    output_init_gain: float = 1.0
 
     def validate(self) -> None:
         if not 0.0 < self.learning_rate <= 10.0:
             raise ConfigError(f"learning_rate must be in (0, 10], got {self.learning_rate}")
         _check_unit("discount", self.discount)
         self.epsilon.validate()
-        for name in ("num_envs", "hidden", "batch_size", "buffer_size", "train_every"):
+        self.reward.validate()
+        for name in ("num_envs", "hidden", "batch_size", "buffer_size", "train_every",
+                     "gradient_steps", "crash_buffer_size"):  # fmt: skip
             _check_positive(name, getattr(self, name))
         for name in ("target_update_every", "torch_threads"):
             _check_positive(name, getattr(self, name))
         if self.learning_starts < 0:
             raise ConfigError(f"learning_starts must be >= 0, got {self.learning_starts}")
+        _check_unit("crash_fraction", self.crash_fraction)
         if self.loss not in ("mse", "huber"):
             raise ConfigError(f"loss must be 'mse' or 'huber', got {self.loss!r}")
         if self.batch_size > self.buffer_size:
@@ -196,6 +276,8 @@ def hyperparameters_from_json(cls: type[H], data: Any, source: str, algo: str) -
     try:
         if "epsilon" in kwargs:
             kwargs["epsilon"] = EpsilonSchedule(**kwargs["epsilon"])
+        if "reward" in kwargs:
+            kwargs["reward"] = RewardShaping(**kwargs["reward"])
         if "bin_edges_m" in kwargs:
             kwargs["bin_edges_m"] = tuple(float(e) for e in kwargs["bin_edges_m"])
         hp = cls(**kwargs)

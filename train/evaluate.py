@@ -1,18 +1,24 @@
-"""Greedy evaluation on held-out seeds: the paper's per-episode F1 and collision-free distance.
+"""Greedy evaluation on held-out seeds: the paper's F1, F1 with progress, collision-free progress.
 
 For each seed ``s`` two drives are made, both exactly as
 ``UrbanEnv(scenario, max_steps=...).reset(seed=s)`` would (the vector env
 seeds row ``i`` with ``seeds[i]``, and the sim guarantees equal trajectories):
 
-1. an episode of at most ``EVAL_MAX_STEPS`` steps, scored TP/FP/FN like a
-   training iteration (the HIL device emulator replays the same seeds);
-2. a drive with no practical step limit until the first collision or
-   ``FREE_DRIVE_CAP_M`` (20 km), whose median over seeds is the
-   "collision-free distance".
+1. an episode of at most ``EVAL_MAX_STEPS`` steps, scored like a training
+   iteration: the paper's TP/FP/FN and the progress reading's TP/FP/FN/NP
+   (``metrics.py``; the HIL device emulator replays the same seeds);
+2. a continuing drive until the first collision, ``FREE_DRIVE_CAP_M`` (20 km)
+   of progress or ``FREE_DRIVE_MAX_STEPS``. Its progress is the
+   "collision-free progress" (median over seeds), its odometer is reported
+   beside it, and collisions per km of progress are the drives' collisions
+   over their summed progress: each drive ends at its first collision, so
+   that is the collision rate per km of progress driven.
 
-Training uses seeds from 1,000,000 upwards (``loop.TRAIN_SEED_BASE``), so
-the default seeds 10000-10019 were never trained on. Both drives are
-``sim.rollout.run_episodes``.
+Progress is the distance along the lanes in their direction
+(``sim/progress.py``): about 0 for a car that parks or circles, negative
+against the lane. Training uses seeds from 1,000,000 upwards
+(``loop.TRAIN_SEED_BASE``), so the default seeds 10000-10019 were never
+trained on. Both drives are ``sim.rollout.run_episodes``.
 """
 
 from __future__ import annotations
@@ -29,11 +35,13 @@ from echodrive.sim.baselines import BatchPolicy
 from echodrive.sim.outcomes import Collision
 
 EVAL_MAX_STEPS = 1000  # [steps] per scored episode, as in training
-FREE_DRIVE_CAP_M = 20_000.0  # [m] collision-free drives stop here
-#: 20 km / (10/3.6 m/s * 0.1 s) = 72,000 steps at full speed.
-FREE_DRIVE_MAX_STEPS = 72_000  # [steps]
+FREE_DRIVE_CAP_M = 20_000.0  # [m] of progress: collision-free drives stop here
+#: 20 km takes 72,000 steps of FORWARD along a lane (10/3.6 m/s * 0.1 s per
+#: step); the cap allows twice that, so a drive making at least half of
+#: FORWARD's progress (the progress reading's bar) can reach 20 km.
+FREE_DRIVE_MAX_STEPS = 144_000  # [steps], 4 h of simulated driving
 DEFAULT_SEEDS = "10000-10019"
-BASELINES: tuple[str, ...] = ("rule", "random", "forward")
+BASELINES: tuple[str, ...] = ("rule", "random", "forward", "stop")
 
 
 @dataclass(frozen=True)
@@ -93,7 +101,7 @@ def policy_from_model_file(path: str | Path) -> GreedyPolicy:
 
 
 def policy_from_baseline(name: str, seed: int = 0) -> GreedyPolicy:
-    """One of the sim's scripted baselines (``rule``, ``random``, ``forward``)."""
+    """One of the sim's scripted baselines (``rule``, ``random``, ``forward``, ``stop``)."""
     from echodrive.sim.baselines import make_policy
 
     return GreedyPolicy(name, "baseline", None, None, make_policy(name, seed))
@@ -106,7 +114,7 @@ def resolve_policy(target: str | None, baseline: str | None) -> GreedyPolicy:
             raise ConfigError("give either a run folder/model file or --policy, not both")
         return policy_from_baseline(baseline)
     if target is None:
-        raise ConfigError("give a run folder or model file, or --policy rule|random|forward")
+        raise ConfigError("give a run folder or model file, or --policy rule|random|forward|stop")
     path = Path(target)
     if path.is_dir():
         return policy_from_run(path)
@@ -117,22 +125,33 @@ def resolve_policy(target: str | None, baseline: str | None) -> GreedyPolicy:
     raise ModelFormatError(f"{path}: not a run folder, .onnx or .npz model")
 
 
+def _km(x: float) -> float:
+    return float(x) / 1000.0
+
+
 def evaluate_policy(
     policy: GreedyPolicy, seeds: list[int], scenario: str, *, free_drive: bool = True
 ) -> dict[str, Any]:
     """Score ``policy`` on ``seeds`` (see the module docstring); a JSON-ready dict."""
     from echodrive.sim import get_scenario, scenario_hash
     from echodrive.sim.rollout import run_episodes
+    from echodrive.train.metrics import f1_of, progress_outcome
 
     start = time.monotonic()
+    cfg = get_scenario(scenario)
+    forward_step_m = cfg.ego_speed_mps * cfg.control_period_s
     scored = run_episodes(policy.act_batch, seeds, scenario, max_steps=EVAL_MAX_STEPS)
     tp, fp, fn = scored.counts()
-    km = float(scored.distance_m.sum()) / 1000.0
+    with_progress = [
+        progress_outcome(c, n, p, forward_step_m)
+        for c, n, p in zip(scored.collision, scored.steps, scored.progress_m, strict=True)
+    ]
+    pcounts = [sum(1 for o in with_progress if o == k) for k in range(4)]
     result: dict[str, Any] = {
         "policy": policy.name,
         "source": policy.source,
         "scenario": scenario,
-        "scenario_hash": scenario_hash(get_scenario(scenario)),
+        "scenario_hash": scenario_hash(cfg),
         "trained_scenario_hash": policy.scenario_hash,
         "seeds": [int(s) for s in seeds],
         "max_steps": EVAL_MAX_STEPS,
@@ -140,34 +159,69 @@ def evaluate_policy(
         "fp": fp,
         "fn": fn,
         "f1": scored.f1(),
-        "km_driven": km,
-        "collisions_per_km": (fp + fn) / km if km > 0 else None,
+        "progress": {"tp": pcounts[0], "np": pcounts[3], "f1": f1_of(pcounts)},
+        "km_driven": _km(scored.distance_m.sum()),
+        "progress_km": _km(scored.progress_m.sum()),
         "episodes": [
-            {"seed": int(s), "outcome": o.name, "steps": int(n), "distance_m": float(d)}
-            for s, o, n, d in zip(
-                seeds, scored.outcomes, scored.steps, scored.distance_m, strict=True
+            {
+                "seed": int(s),
+                "outcome": o.name,
+                "progress_outcome": po.name,
+                "steps": int(n),
+                "distance_m": float(d),
+                "progress_m": float(p),
+            }
+            for s, o, po, n, d, p in zip(
+                seeds,
+                scored.outcomes,
+                with_progress,
+                scored.steps,
+                scored.distance_m,
+                scored.progress_m,
+                strict=True,
             )
         ],
     }
     if free_drive:
-        drive = run_episodes(
-            policy.act_batch,
-            seeds,
-            scenario,
-            max_steps=FREE_DRIVE_MAX_STEPS,
-            stop_at_m=FREE_DRIVE_CAP_M,
-        )
-        capped = np.minimum(drive.distance_m, FREE_DRIVE_CAP_M)
-        ended = [
-            Collision(c).kind or ("20km" if d >= FREE_DRIVE_CAP_M else "step_limit")
-            for c, d in zip(drive.collision, drive.distance_m, strict=True)
-        ]
-        result["collision_free_km_median"] = float(np.median(capped)) / 1000.0
-        result["collision_free_cap_km"] = FREE_DRIVE_CAP_M / 1000.0
-        result["collision_free_max_steps"] = FREE_DRIVE_MAX_STEPS
-        result["collision_free"] = [
-            {"seed": int(s), "distance_m": float(d), "steps": int(n), "ended": e}
-            for s, d, n, e in zip(seeds, capped, drive.steps, ended, strict=True)
-        ]
+        result["free_drive"] = free_drive_summary(policy, seeds, scenario)
     result["wall_s"] = time.monotonic() - start
     return result
+
+
+def free_drive_summary(policy: GreedyPolicy, seeds: list[int], scenario: str) -> dict[str, Any]:
+    """Continuing drives to the first collision, 20 km of progress or the step cap."""
+    from echodrive.sim.rollout import run_episodes
+
+    drive = run_episodes(
+        policy.act_batch,
+        seeds,
+        scenario,
+        max_steps=FREE_DRIVE_MAX_STEPS,
+        stop_at_progress_m=FREE_DRIVE_CAP_M,
+    )
+    collisions = int(np.count_nonzero(drive.collision))
+    progress_km = _km(drive.progress_m.sum())
+    odometer_km = _km(drive.distance_m.sum())
+    ended = [
+        Collision(c).kind or ("20km" if p >= FREE_DRIVE_CAP_M else "step_cap")
+        for c, p in zip(drive.collision, drive.progress_m, strict=True)
+    ]
+    return {
+        "progress_km_median": _km(np.median(drive.progress_m)),
+        "odometer_km_median": _km(np.median(drive.distance_m)),
+        "collisions": collisions,
+        "progress_km": progress_km,
+        "odometer_km": odometer_km,
+        #: None when the drives made no forward progress at all (a parked car).
+        "collisions_per_progress_km": collisions / progress_km if progress_km > 0 else None,
+        "collisions_per_odometer_km": collisions / odometer_km if odometer_km > 0 else None,
+        "cap_progress_km": FREE_DRIVE_CAP_M / 1000.0,
+        "max_steps": FREE_DRIVE_MAX_STEPS,
+        "drives": [
+            {"seed": int(s), "progress_m": float(p), "distance_m": float(d), "steps": int(n)}
+            | {"ended": e}
+            for s, p, d, n, e in zip(
+                seeds, drive.progress_m, drive.distance_m, drive.steps, ended, strict=True
+            )
+        ],
+    }

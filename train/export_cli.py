@@ -9,7 +9,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
+
+#: Above this share of never-trained table rows the export warns.
+UNTRAINED_WARN_FRACTION = 0.5
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -65,6 +69,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         seed=args.parity_seed,
         header_q_values=args.header_q_values,
     )
+    _warn_untrained(report["parity"])
     if args.json:
         print(json.dumps(report, indent=2, sort_keys=True))
         return 0
@@ -82,7 +87,8 @@ def cmd_export(args: argparse.Namespace) -> int:
         )
     else:
         c = (
-            f"{p['c_mismatches']} of {p['c_states']:,} (mm states)"
+            f"{p['c_mismatches']} of {p['c_states']:,} readings in whole millimetres, "
+            "as the C header takes them"
             if p["c_mismatches"] is not None
             else f"skipped: {p['c_skipped']}"
         )
@@ -94,3 +100,16 @@ def cmd_export(args: argparse.Namespace) -> int:
         )
     print(f"report: {args.out / REPORT_FILE} (passed: {report['passed']})")
     return 0
+
+
+def _warn_untrained(parity: dict) -> None:
+    """Say on stderr when most of an exported table was never trained."""
+    rows, tied = parity.get("table_rows"), parity.get("rows_all_tied")
+    if not rows or tied is None or tied / rows <= UNTRAINED_WARN_FRACTION:
+        return
+    print(
+        f"echodrive: warning: {tied:,} of {rows:,} table rows ({tied / rows:.0%}) were never "
+        "trained (all four Q-values equal), so the car drives FORWARD in those states; "
+        "train longer (more --iterations) before trusting this table",
+        file=sys.stderr,
+    )

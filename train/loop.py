@@ -22,7 +22,6 @@ from typing import Any
 import numpy as np
 
 from echodrive.atomic import write_json_atomic
-from echodrive.sim.outcomes import outcome_of
 from echodrive.train.checkpoint import (
     CONFIG_FILE,
     METRICS_FILE,
@@ -32,7 +31,8 @@ from echodrive.train.checkpoint import (
 )
 from echodrive.train.learners import learner_spec
 from echodrive.train.learners.base import Learner, Transition, epsilon_greedy
-from echodrive.train.metrics import EpisodeRecord, F1Tracker, append_metrics, truncate_metrics
+from echodrive.train.metrics import Readings
+from echodrive.train.metrics_csv import EpisodeRecord, append_metrics, truncate_metrics
 
 TRAIN_SEED_BASE = 1_000_000
 DEFAULT_CHECKPOINT_EVERY = 500  # [episodes]
@@ -40,6 +40,14 @@ WINDOW_NOTE = (
     "f1 is cumulative over all training episodes; the paper's Table 1 "
     "is not internally cumulative, so f1_window (last `window` episodes) is reported beside it"
 )
+
+
+def forward_step_m(scenario: str) -> float:
+    """FORWARD's progress per step along a lane [m]: the progress reading's yardstick."""
+    from echodrive.sim import get_scenario
+
+    cfg = get_scenario(scenario)
+    return cfg.ego_speed_mps * cfg.control_period_s
 
 
 def train_reset_seed(seed: int, episodes_done: int) -> int:
@@ -50,8 +58,8 @@ def train_reset_seed(seed: int, episodes_done: int) -> int:
 class _Run:
     """Mutable bookkeeping of one training process (tracker, timers, pending rows)."""
 
-    def __init__(self, tracker: F1Tracker, wall_s: float, env_steps: int) -> None:
-        self.tracker = tracker
+    def __init__(self, readings: Readings, wall_s: float, env_steps: int) -> None:
+        self.readings = readings
         self.wall_offset_s = wall_s
         self.started = time.monotonic()
         self.env_steps = env_steps
@@ -64,7 +72,7 @@ class _Run:
 
     def state(self, rng: np.random.Generator) -> dict[str, Any]:
         return {
-            "tracker": self.tracker.state_dict(),
+            "readings": self.readings.state_dict(),
             "rng": rng.bit_generator.state,
             "wall_s": self.wall_s(),
             "env_steps": self.env_steps,
@@ -77,26 +85,33 @@ def _record_finished(
     """Count the episodes of ``rows`` that finished this step; returns how many were counted."""
     loss = run.loss_sum / run.loss_n if run.loss_n else None
     counted = 0
+    r = run.readings
     for i in rows:
-        if run.tracker.episodes >= budget:
+        if r.episodes >= budget:
             break
-        outcome = outcome_of(info["collision"][i])
-        run.tracker.record(outcome)
-        tp, fp, fn = run.tracker.counts
+        steps, progress = int(info["step"][i]), float(info["episode_progress_m"][i])
+        outcome, scored = r.record_episode(int(info["collision"][i]), steps, progress)
+        tp, fp, fn = r.episode.counts
         run.pending.append(
             EpisodeRecord(
-                episode=run.tracker.episodes,
+                episode=r.episodes,
                 outcome=outcome,
                 tp=tp,
                 fp=fp,
                 fn=fn,
-                f1=run.tracker.f1(),
-                f1_window=run.tracker.f1_window(),
-                steps=int(info["step"][i]),
+                f1=r.episode.f1(),
+                f1_window=r.episode.f1_window(),
+                steps=steps,
                 distance_m=float(info["distance_m"][i]),
                 episode_return=float(ep_return[i]),
                 epsilon=epsilon,
                 loss=loss,
+                progress_m=progress,
+                progress_outcome=scored,
+                np_count=r.progress.counts[3],
+                f1_progress=r.progress.f1(),
+                f1_progress_window=r.progress.f1_window(),
+                frames=r.frame.frames,
                 wall_s=run.wall_s(),
             )
         )
@@ -114,33 +129,26 @@ def _save(run_dir: Path, config: dict, learner: Learner, run: _Run, rng) -> None
     """
     append_metrics(run_dir / METRICS_FILE, run.pending)
     run.pending.clear()
-    learner.save(run_dir, checkpoint_header(config, run.tracker.episodes, run.state(rng)))
+    learner.save(run_dir, checkpoint_header(config, run.readings.episodes, run.state(rng)))
 
 
 def summarize(config: dict, run: _Run, *, interrupted: bool) -> dict[str, Any]:
-    """The ``summary.json`` object: Table 1's figures, totals and speed."""
-    t = run.tracker
+    """The ``summary.json`` object: Table 1's figures in every reading, totals and speed."""
     wall = run.wall_s()
+    done = run.readings.episodes
     return {
         "algo": config["algo"],
         "scenario": config["scenario"],
         "scenario_hash": config["scenario_hash"],
         "seed": config["seed"],
         "iterations": config["iterations"],
-        "iterations_done": t.episodes,
-        "complete": t.episodes >= config["iterations"],
+        "iterations_done": done,
+        "complete": done >= config["iterations"],
         "interrupted": interrupted,
-        "tp": t.counts[0],
-        "fp": t.counts[1],
-        "fn": t.counts[2],
-        "f1": t.f1(),
-        "f1_window": t.f1_window(),
-        "window": t.window,
-        "f1_at": {str(n): f for n, f in t.f1_at().items()},
-        "tp_fp_fn_at": {str(n): list(c) for n, c in sorted(t.snapshots.items())},
+        **run.readings.summary(),
         "env_steps": run.env_steps,
         "wall_s": wall,
-        "episodes_per_s": t.episodes / wall if wall > 0 else 0.0,
+        "episodes_per_s": done / wall if wall > 0 else 0.0,
         "env_steps_per_s": run.env_steps / wall if wall > 0 else 0.0,
         "note": WINDOW_NOTE,
     }
@@ -159,15 +167,15 @@ def _restore(run_dir: Path, config: dict, learner: Learner, rng: np.random.Gener
     try:
         rng.bit_generator.state = ckpt.state["rng"]
         run = _Run(
-            F1Tracker.from_state_dict(ckpt.state["tracker"]),
+            Readings.from_state_dict(ckpt.state["readings"]),
             float(ckpt.state["wall_s"]),
             int(ckpt.state["env_steps"]),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ModelFormatError(f"{ckpt.path}: corrupt training state ({exc})") from None
-    if run.tracker.episodes != ckpt.iterations_done:
+    if run.readings.episodes != ckpt.iterations_done:
         raise ModelFormatError(f"{ckpt.path}: tracker and iterations_done disagree")
-    truncate_metrics(run_dir / METRICS_FILE, run.tracker.episodes)
+    truncate_metrics(run_dir / METRICS_FILE, run.readings.episodes)
     return run
 
 
@@ -180,7 +188,7 @@ class _Stepper:
         self.env, self.learner, self.hp, self.rng, self.run = env, learner, hp, rng, run
         obs, _ = env.reset(seed=reset_seed)
         self.feats = learner.features(obs)
-        self.epsilon = hp.epsilon.value(run.tracker.episodes)
+        self.epsilon = hp.epsilon.value(run.readings.episodes)
         self.actions = epsilon_greedy(learner.greedy(self.feats), self.epsilon, rng)
         self.ep_return = np.zeros(hp.num_envs, dtype=np.float64)
 
@@ -189,8 +197,14 @@ class _Stepper:
         learner, run = self.learner, self.run
         obs, reward, terminated, truncated, info = self.env.step(self.actions)
         run.env_steps += self.hp.num_envs
-        self.ep_return += reward
+        run.readings.record_step(info["collision"])
         done = terminated | truncated
+        arrived = None  # the readings each action led to (a finished episode's last ones)
+        if self.hp.reward.uses_ranges:
+            arrived = obs.copy()
+            arrived[done] = info["final_obs"][done]
+        reward = self.hp.reward.shaped(reward, info["progress_m"], arrived)
+        self.ep_return += reward
         next_feats = learner.features(obs)
         boot_feats = next_feats
         if done.any():  # bootstrap from the state the action led to, not the reset one
@@ -208,8 +222,8 @@ class _Stepper:
             rows = np.flatnonzero(done)
             counted = _record_finished(run, rows, info, self.ep_return, self.epsilon, budget)
             self.ep_return[rows] = 0.0
-            self.epsilon = self.hp.epsilon.value(run.tracker.episodes)
-            learner.schedule(run.tracker.episodes, budget)
+            self.epsilon = self.hp.epsilon.value(run.readings.episodes)
+            learner.schedule(run.readings.episodes, budget)
             # Fresh episodes start with an action chosen in their own first state.
             fresh = learner.greedy(next_feats[rows])
             next_actions[rows] = epsilon_greedy(fresh, self.epsilon, self.rng)
@@ -241,7 +255,7 @@ def train_run(
         run = _restore(run_dir, config, learner, rng)
     else:  # a new run, or one killed before its first checkpoint: no rows count yet
         truncate_metrics(run_dir / METRICS_FILE, 0)
-        run = _Run(F1Tracker(), 0.0, 0)
+        run = _Run(Readings(forward_step_m(config["scenario"])), 0.0, 0)
     env = UrbanVectorEnv(
         hp.num_envs,
         config["scenario"],
@@ -250,7 +264,7 @@ def train_run(
     )
     bar = tqdm(
         total=budget,
-        initial=run.tracker.episodes,
+        initial=run.readings.episodes,
         unit="ep",
         desc=algo,
         file=sys.stderr,
@@ -258,12 +272,14 @@ def train_run(
         mininterval=0.5,
         dynamic_ncols=True,
     )
-    next_ckpt = (run.tracker.episodes // checkpoint_every + 1) * checkpoint_every
+    next_ckpt = (run.readings.episodes // checkpoint_every + 1) * checkpoint_every
     interrupted = False
     try:
-        learner.schedule(run.tracker.episodes, budget)
-        stepper = _Stepper(env, learner, hp, rng, run, train_reset_seed(seed, run.tracker.episodes))
-        while run.tracker.episodes < budget:
+        learner.schedule(run.readings.episodes, budget)
+        stepper = _Stepper(
+            env, learner, hp, rng, run, train_reset_seed(seed, run.readings.episodes)
+        )
+        while run.readings.episodes < budget:
             if should_stop():
                 interrupted = True
                 break
@@ -272,11 +288,13 @@ def train_run(
                 continue
             bar.update(counted)
             bar.set_postfix(
-                f1=f"{run.tracker.f1():.4f}", f1_win=f"{run.tracker.f1_window():.4f}", refresh=False
+                f1=f"{run.readings.episode.f1():.4f}",
+                f1_progress=f"{run.readings.progress.f1():.4f}",
+                refresh=False,
             )
-            if next_ckpt <= run.tracker.episodes < budget:
+            if next_ckpt <= run.readings.episodes < budget:
                 _save(run_dir, config, learner, run, rng)
-                next_ckpt = (run.tracker.episodes // checkpoint_every + 1) * checkpoint_every
+                next_ckpt = (run.readings.episodes // checkpoint_every + 1) * checkpoint_every
     except KeyboardInterrupt:
         interrupted = True
     finally:

@@ -2,7 +2,9 @@
 
 Table 1: TP/FP/FN/F1 of Q-learning and SARSA during training; Table 3: all
 three learners at 17,500 iterations. (Table 1 is not internally cumulative:
-see ``metrics.py``.)
+see ``metrics.py``.) The targets of ``echodrive bench paper`` hold the
+learners to the paper's F1 on the stricter F1 with progress, and to driving
+its roads: collision-free progress along the lanes on held-out seeds.
 """
 
 from __future__ import annotations
@@ -32,7 +34,15 @@ TABLE3: dict[str, tuple[int, int, int, float]] = {
     "mlp-sarsa": (17375, 358, 68, 0.9878),
 }
 
-#: Greedy MLP-SARSA must drive at least this far, median over held-out seeds.
+#: Greedy MLP-SARSA's median collision-free progress over held-out seeds.
 TARGET_COLLISION_FREE_KM = 10.0  # [km]
+#: Greedy SARSA's and Q-learning's median collision-free progress.
+TARGET_TABULAR_COLLISION_FREE_KM = 1.0  # [km]
+#: Greedy MLP-SARSA's collisions per km of progress, at most.
+TARGET_COLLISIONS_PER_KM = 0.1  # [1/km]
+#: Greedy MLP-SARSA's median collision-free progress with a real HC-SR04's imperfections.
+TARGET_SENSOR_COLLISION_FREE_KM = 5.0  # [km]
+#: Every learner has at most 1/this of the rule baseline's collisions per km of progress.
+TARGET_RULE_FACTOR = 10.0
 #: The whole ``echodrive bench paper`` should finish within this.
 TARGET_BENCH_WALL_S = 600.0  # [s]

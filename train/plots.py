@@ -1,4 +1,9 @@
-"""PNG plots of training runs: the paper's Figure 2 (F1), 3B (loss) and 3C (distance per run)."""
+"""PNG plots of training runs: the paper's Figure 2 (F1), 3B (loss) and 3C (distance per run).
+
+The F1 plot draws the paper's per-episode F1 and the F1 with progress
+(``metrics.py``) for each run; the distance plot draws each episode's
+progress along the lanes beside its odometer.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +14,7 @@ import numpy as np
 from echodrive.atomic import atomic_write_bytes
 from echodrive.train.checkpoint import METRICS_FILE, read_config
 from echodrive.train.learners import learner_spec
-from echodrive.train.metrics import read_metrics
+from echodrive.train.metrics_csv import read_metrics
 
 SMOOTH_EPISODES = 100  # [episodes] moving average of the noisy per-episode curves
 
@@ -63,6 +68,13 @@ def write_plots(out_dir: str | Path, run_dirs: list[Path]) -> list[Path]:
             alpha=0.6,
             label=f"{algo} (last 1,000)",
         )
+        ax.plot(
+            ep,
+            _column(rows, "f1_progress"),
+            ":",
+            color=line.get_color(),
+            label=f"{algo} (with progress, cumulative)",
+        )
     ax.set(xlabel="iteration (episode)", ylabel="F1", ylim=(0, 1), title="F1 during training")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -89,11 +101,20 @@ def write_plots(out_dir: str | Path, run_dirs: list[Path]) -> list[Path]:
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for algo, rows in runs:
-        ax.plot(_column(rows, "episode"), _smooth(_column(rows, "distance_m")), label=algo)
+        ep = _column(rows, "episode")
+        (line,) = ax.plot(ep, _smooth(_column(rows, "progress_m")), label=f"{algo} (progress)")
+        ax.plot(
+            ep,
+            _smooth(_column(rows, "distance_m")),
+            "--",
+            color=line.get_color(),
+            alpha=0.6,
+            label=f"{algo} (odometer)",
+        )
     ax.set(
         xlabel="iteration (episode)",
-        ylabel=f"distance per run [m], mean of {SMOOTH_EPISODES}",
-        title="Distance driven per run",
+        ylabel=f"per run [m], mean of {SMOOTH_EPISODES}",
+        title="Progress along the lanes and distance driven per run",
     )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)

@@ -218,6 +218,17 @@ def test_failed_parity_installs_nothing_and_keeps_the_previous_export(
     assert [p.name for p in fresh.iterdir()] == [FAILED_REPORT_FILE]
 
 
+def test_table_export_warns_when_most_rows_were_never_trained(runs, tmp_path):
+    """20 episodes leave almost the whole table at its initial values: the user is told."""
+    done = _ok(_cli("export", runs["q-learning"], "--out", tmp_path / "q", "--json",
+                    "--parity-states", PARITY))  # fmt: skip
+    report = json.loads(done.stdout)  # the warning goes to stderr, the JSON stays clean
+    tied, rows = report["parity"]["rows_all_tied"], report["parity"]["table_rows"]
+    assert tied / rows > 0.5
+    assert f"warning: {tied:,} of {rows:,} table rows" in done.stderr
+    assert "never trained" in done.stderr
+
+
 def test_table_format_subset(runs, tmp_path):
     dest = tmp_path / "npz-only"
     export.export_run(runs["q-learning"], dest, formats=("npz",), parity_count=2000)

@@ -9,7 +9,13 @@ import torch
 from echodrive.deploy.discretize import DEFAULT_BIN_EDGES_M, num_states, state_index
 from echodrive.errors import ConfigError
 from echodrive.layout import NO_ECHO_M, RANGE_MIN_M, Action
-from echodrive.train.config import EpsilonSchedule, MlpHyperparameters, TabularHyperparameters
+from echodrive.train.config import (
+    EpsilonSchedule,
+    MlpHyperparameters,
+    RewardShaping,
+    TabularHyperparameters,
+    hyperparameters_to_json,
+)
 from echodrive.train.learners import ALGOS, LEARNERS, TABULAR_ALGOS, learner_spec
 from echodrive.train.learners.base import Transition, epsilon_greedy
 from echodrive.train.learners.mlp_sarsa import MlpSarsaLearner, ReplayBuffer
@@ -228,3 +234,59 @@ def test_replay_buffer_wraps_and_round_trips():
     other = ReplayBuffer(5)
     other.load_state_dict(buf.state_dict())
     assert other.pos == 1 and np.array_equal(other.obs, buf.obs)
+
+
+def test_paper_preset_adds_nothing_beyond_the_paper():
+    for algo in ALGOS:
+        hp = learner_spec(algo).default_hyperparameters("paper")
+        assert hp.reward == RewardShaping()
+        assert hp.initial_q_move == 0.0
+    mlp = learner_spec("mlp-sarsa").default_hyperparameters("paper")
+    assert (mlp.crash_fraction, mlp.gradient_steps, mlp.output_init_gain) == (0.0, 1, 1.0)
+
+
+def test_reward_shaping_adds_progress_a_step_term_and_a_near_cost():
+    shaping = RewardShaping(progress_per_m=36.0, step=-5.0, near_m=1.0, near_per_m=100.0)
+    reward = np.array([5.0, 5.0, -500.0])
+    progress = np.array([0.25, -0.1, 0.0])
+    ranges = np.full((3, 7), 4.0)
+    ranges[1, 0] = 0.2  # the -75 degree sensor is not a front sensor: no cost
+    ranges[2, 3] = 0.4  # dead ahead, 0.6 m inside near_m
+    out = shaping.shaped(reward, progress, ranges)
+    np.testing.assert_allclose(out, [5 - 5 + 9.0, 5 - 5 - 3.6, -500 - 5 - 60.0])
+    assert RewardShaping().shaped(reward, progress, ranges) is reward  # the paper's reward
+
+
+def test_hyperparameters_round_trip_through_json_with_their_shaping():
+    for algo in ALGOS:
+        spec = learner_spec(algo)
+        hp = spec.default_hyperparameters()
+        assert spec.hyperparameters_from_json(hyperparameters_to_json(hp), "config.json") == hp
+    with pytest.raises(ConfigError, match=r"config\.json: .*reward step"):
+        spec.hyperparameters_from_json({"reward": {"step": float("nan")}}, "config.json")
+
+
+def test_tabular_prior_starts_the_moving_actions_below_stop():
+    learner = TabularLearner("sarsa", TabularHyperparameters(initial_q_move=-1.0))
+    assert (learner.q_table[:, Action.STOP] == 0.0).all()
+    assert (learner.q_table[:, [Action.FORWARD, Action.LEFT, Action.RIGHT]] == -1.0).all()
+    assert (learner.greedy(np.arange(10)) == Action.STOP).all()
+
+
+def test_mlp_prior_makes_the_untrained_network_stop():
+    learner = _mlp(initial_q_move=-10.0, output_init_gain=0.01)
+    s = np.random.default_rng(4).uniform(0.02, 4.0, size=(256, 7)).astype(np.float32)
+    assert (learner.greedy(s) == Action.STOP).all()
+
+
+def test_crashes_are_kept_apart_and_drawn_at_their_share_of_each_minibatch():
+    learner = _mlp(crash_fraction=0.25, batch_size=8, learning_starts=0, crash_buffer_size=4)
+    rng = np.random.default_rng(5)
+    obs = rng.uniform(0.1, 4.0, size=(6, 7)).astype(np.float32)
+    crashed = np.array([False, True, False, False, True, False])
+    learner.update(Transition(obs, np.zeros(6, np.int64), np.where(crashed, -500.0, 5.0),
+                              obs, np.zeros(6, np.int64), crashed))  # fmt: skip
+    assert learner.crashes.size == 2 and learner.buffer.size == 6
+    batch = learner.sample()
+    assert len(batch.actions) == 8
+    assert batch.terminated[-2:].all()  # 0.25 * 8 = 2 rows from the crash buffer

@@ -42,6 +42,10 @@ def test_tiny_run_of_each_algorithm(tiny_runs, tiny_iterations, algo):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["iterations_done"] == tiny_iterations and summary["complete"]
     assert summary["tp"] + summary["fp"] + summary["fn"] == tiny_iterations
+    progress = summary["progress"]
+    assert progress["tp"] + progress["fp"] + progress["fn"] + progress["np"] == tiny_iterations
+    assert (progress["fp"], progress["fn"]) == (summary["fp"], summary["fn"])
+    assert summary["frame"]["frames"] == summary["env_steps"]
     assert load_run(run).iterations_done == tiny_iterations
 
 
@@ -89,8 +93,12 @@ def test_evaluate_baseline_with_free_drive_matches_single_env_episodes():
             obs, _, term, trunc, info = env.step(a)
             steps += 1
         assert (steps, info["distance_m"]) == (ep["steps"], pytest.approx(ep["distance_m"]))
-    assert result["collision_free_km_median"] < 1.0  # always-forward crashes soon
-    assert len(result["collision_free"]) == 4
+        assert info["episode_progress_m"] == pytest.approx(ep["progress_m"])
+    free = result["free_drive"]
+    assert free["progress_km_median"] < 1.0  # always-forward crashes soon
+    assert {d["ended"] for d in free["drives"]} <= {"obstacle", "border"}
+    assert free["collisions"] == 4
+    assert free["collisions_per_progress_km"] == pytest.approx(4 / free["progress_km"])
 
 
 @pytest.mark.parametrize(
@@ -145,6 +153,21 @@ def test_resume_of_foreign_or_corrupt_folders_exits_2_and_touches_nothing(tiny_r
 
     proc = run_cli("train", "--resume", "--algo", "sarsa", "--out", str(tiny_runs["q-learning"]))
     assert proc.returncode == 2 and "differs" in proc.stderr
+
+
+def _rows_without_wall_time(run: Path) -> list[dict[str, str]]:
+    with open(run / "metrics.csv", newline="") as f:
+        return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
+
+
+@pytest.mark.parametrize("algo", ["sarsa", "mlp-sarsa"])
+def test_same_config_and_seed_give_the_same_metrics_csv(tiny_runs, tiny_iterations, tmp_path, algo):
+    from echodrive.testing.models import train_run
+
+    again = train_run(tmp_path / "again", algo, tiny_iterations)
+    assert _rows_without_wall_time(again) == _rows_without_wall_time(tiny_runs[algo])
+    other = train_run(tmp_path / "other", algo, tiny_iterations, seed=1)
+    assert _rows_without_wall_time(other) != _rows_without_wall_time(tiny_runs[algo])
 
 
 def test_resume_extends_a_run_with_a_continuing_metrics_csv(tiny_runs, tmp_path):

@@ -30,7 +30,7 @@ import torch.nn.functional as F
 
 from echodrive.atomic import atomic_write_bytes
 from echodrive.errors import ModelFormatError
-from echodrive.layout import NUM_SENSORS
+from echodrive.layout import NUM_SENSORS, Action
 from echodrive.train.config import MlpHyperparameters
 from echodrive.train.learners import LearnerSpec, learner_spec
 from echodrive.train.learners.base import Transition
@@ -101,6 +101,23 @@ class ReplayBuffer:
         self.pos = int(state["pos"]) % self.capacity
 
 
+def _take(t: Transition, idx: np.ndarray) -> Transition:
+    """The rows ``idx`` of a batch."""
+    return Transition(
+        t.features[idx], t.actions[idx], t.rewards[idx], t.next_features[idx],
+        t.next_actions[idx], t.terminated[idx],
+    )  # fmt: skip
+
+
+def _concat(a: Transition, b: Transition) -> Transition:
+    """Two batches as one."""
+    return Transition(*(np.concatenate([x, y]) for x, y in zip(
+        (a.features, a.actions, a.rewards, a.next_features, a.next_actions, a.terminated),
+        (b.features, b.actions, b.rewards, b.next_features, b.next_actions, b.terminated),
+        strict=True,
+    )))  # fmt: skip
+
+
 def _numpy_views(net: QNetwork) -> tuple[np.ndarray, ...]:
     """numpy views sharing memory with ``net``'s tensors (in-place updates show through)."""
     tensors = (
@@ -135,6 +152,17 @@ def build_q_network(path: Path, payload: dict[str, Any]) -> QNetwork:
     return net.eval()
 
 
+def _initialise_output(net: QNetwork, hp: MlpHyperparameters) -> None:
+    """Shrink the last layer's initial weights by ``output_init_gain`` and start its
+    biases at the prior: STOP at 0, the moving actions at ``initial_q_move``."""
+    with torch.no_grad():
+        net.out.weight.mul_(hp.output_init_gain)
+        net.out.bias.mul_(hp.output_init_gain)
+        prior = torch.full((len(Action),), hp.initial_q_move / float(net.output_scale))
+        prior[Action.STOP] = 0.0
+        net.out.bias.add_(prior)
+
+
 class MlpSarsaLearner:
     """The MLP-SARSA learner: features are the raw ranges [m]; scaling is inside the net."""
 
@@ -147,10 +175,13 @@ class MlpSarsaLearner:
         torch.set_num_threads(hp.torch_threads)
         torch.manual_seed(seed)
         self.net = QNetwork(hidden=hp.hidden)
+        _initialise_output(self.net, hp)
         self.target_net = copy.deepcopy(self.net).eval()
         # The fused CPU kernel is 2-3x faster than the default for these small tensors.
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=hp.learning_rate, fused=True)
         self.buffer = ReplayBuffer(hp.buffer_size)
+        #: Crash transitions apart: rare, and the only ones that teach what -500 is.
+        self.crashes = ReplayBuffer(hp.crash_buffer_size)
         self._views = _numpy_views(self.net)
         self._target_views = _numpy_views(self.target_net)
         self.vector_steps = 0
@@ -201,13 +232,26 @@ class MlpSarsaLearner:
         return loss.item()
 
     def update(self, t: Transition) -> float | None:
-        """Store the batch; every ``train_every`` vector steps take one gradient step."""
+        """Store the batch; every ``train_every`` vector steps take ``gradient_steps`` steps."""
         self.buffer.add(t)
+        if self.hp.crash_fraction > 0.0 and t.terminated.any():
+            self.crashes.add(_take(t, np.flatnonzero(t.terminated)))
         self.vector_steps += 1
         ready = self.buffer.size >= max(self.hp.learning_starts, self.hp.batch_size)
         if not ready or self.vector_steps % self.hp.train_every:
             return None
-        return self.gradient_step(self.buffer.sample(self.hp.batch_size, self.rng))
+        total = 0.0
+        for _ in range(self.hp.gradient_steps):
+            total += self.gradient_step(self.sample())
+        return total / self.hp.gradient_steps
+
+    def sample(self) -> Transition:
+        """A minibatch: ``crash_fraction`` of it from the crash buffer (once it holds any)."""
+        n_crash = round(self.hp.crash_fraction * self.hp.batch_size) if self.crashes.size else 0
+        batch = self.buffer.sample(self.hp.batch_size - n_crash, self.rng)
+        if n_crash:
+            batch = _concat(batch, self.crashes.sample(n_crash, self.rng))
+        return batch
 
     def schedule(self, episodes_done: int, budget: int) -> None:
         """Set Adam's step size for the run's progress (``lr_anneal``)."""
@@ -227,6 +271,7 @@ class MlpSarsaLearner:
             "target_model": self.target_net.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "replay": self.buffer.state_dict(),
+            "crash_replay": self.crashes.state_dict(),
             "vector_steps": self.vector_steps,
             "gradient_steps": self.gradient_steps,
         }
@@ -243,6 +288,7 @@ class MlpSarsaLearner:
             self.target_net.load_state_dict(p["target_model"])
             self.optimizer.load_state_dict(p["optimizer"])
             self.buffer.load_state_dict(p["replay"])
+            self.crashes.load_state_dict(p["crash_replay"])
             self.vector_steps = int(p["vector_steps"])
             self.gradient_steps = int(p["gradient_steps"])
         except (KeyError, RuntimeError, ValueError, TypeError, AttributeError) as exc:

@@ -84,6 +84,9 @@ class TabularLearner:
         self.on_policy = algo == "sarsa"
         self.bin_edges = validate_edges(hp.bin_edges_m)
         self.q_table = np.zeros((num_states(self.bin_edges), NUM_ACTIONS), dtype=np.float64)
+        # The prior: STOP at 0, the moving actions at ``initial_q_move``.
+        moving = [a for a in Action if a != Action.STOP]
+        self.q_table[:, moving] = hp.initial_q_move
 
     @classmethod
     def create(
