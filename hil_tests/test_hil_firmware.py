@@ -30,6 +30,7 @@ SEED = 10_002  # its first episode ends in a crash within the run, so both kinds
 STEPS = 300
 WATCHDOG_S = 0.250  # [s] the firmware's motor watchdog (docs/protocol.md)
 LOOP_TICK_S = 0.001  # [s] the firmware's main loop looks at least once per 1 ms tick
+DRIVEN_CYCLES = 50  # control cycles the runtime drives before it is killed
 
 
 @pytest.fixture(scope="session")
@@ -40,6 +41,17 @@ def firmware_built(real_link):
         return build()
     except ToolchainError as exc:
         pytest.skip(str(exc))
+
+
+def _wait_for_cycles(telemetry, cycles: int, *procs, deadline_s: float = 120.0) -> None:
+    """Until the runtime's telemetry holds ``cycles`` control cycles (both processes alive)."""
+    deadline = time.monotonic() + deadline_s
+    while time.monotonic() < deadline:
+        assert all(p.poll() is None for p in procs), "a process ended on its own"
+        if telemetry.exists() and telemetry.read_text().count('"type":"cycle"') >= cycles:
+            return
+        time.sleep(0.05)
+    pytest.fail(f"{telemetry}: fewer than {cycles} cycles within {deadline_s:.0f} s")
 
 
 def _cycles(folder) -> list[tuple[int, tuple[int, ...], int]]:
@@ -84,12 +96,13 @@ def test_sigkill_of_the_runtime_firmware_watchdog_stops_the_motors(
     run = None
     try:
         url = link_url(read_announcement(emu, STARTUP_TIMEOUT_S))
+        telemetry = tmp_path / "telemetry.jsonl"
         run = subprocess.Popen(
-            [sys.executable, "-m", "echodrive", "run", "--model", str(onnx_model), "--link", url],
+            [sys.executable, "-m", "echodrive", "run", "--model", str(onnx_model), "--link", url,
+             "--telemetry", str(telemetry)],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
-        time.sleep(3.0)  # start-up, then a few hundred lockstep cycles
-        assert run.poll() is None and emu.poll() is None, "a process ended on its own"
+        _wait_for_cycles(telemetry, DRIVEN_CYCLES, run, emu)
         run.send_signal(signal.SIGKILL)
         run.wait(timeout=10)
         assert emu.wait(timeout=60) == 0  # the rest of its steps, host gone: it exits by itself
@@ -98,7 +111,7 @@ def test_sigkill_of_the_runtime_firmware_watchdog_stops_the_motors(
         stop_process(emu)
         emu.stdout.close()
     s = json.loads(summary.read_text())
-    assert s["frames"]["commands_received"] > 20  # it really was driving
+    assert s["frames"]["commands_received"] >= DRIVEN_CYCLES  # it really was driving
     (trip,) = s["watchdog"]["trips"]
     # Simulated time: the motors stop 250 ms after the last command arrived, at
     # the loop pass that sees it (one 1 ms tick at most). On the pins that is
