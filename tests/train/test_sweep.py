@@ -279,3 +279,13 @@ def test_a_killed_sweep_resumes_keeping_finished_trials(tmp_path):
     resumed = _rows(second / "metrics.csv")
     assert len(resumed) == iterations and resumed[:done_at_kill] == prefix
     assert all(r["status"] == "ok" for r in rows.values())
+
+
+def test_an_unreachable_cluster_is_refused_before_anything_is_written(tmp_path):
+    out = tmp_path / "sweep"
+    proc = run_cli(
+        "sweep", "--algo", "sarsa", "--iterations", "5", "--out", out, "--address", "127.0.0.1:9"
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr[-4000:]
+    assert "--address 127.0.0.1:9: no Ray cluster answers there" in proc.stderr
+    assert not out.exists()
