@@ -1,4 +1,4 @@
-"""A sweep's results: ``results.csv`` and ``results.json``, the table, per-config mean and spread, plots.
+"""A sweep's results: ``results.csv``, ``results.json``, the table, per-config spread, plots.
 
 One row per trial: its name, status, seed and swept values, the held-out
 scores (``spec.SCORES``), the counts and its run folder; a failed trial keeps
@@ -29,8 +29,8 @@ RESULTS_FORMAT = "echodrive-sweep-results"
 PLOTS_DIR = "plots"
 COUNT_COLUMNS = ("tp", "fp", "fn", "km_driven")
 RUN_COLUMNS = ("train_f1", "train_f1_window", "iterations_done", "started_at_episode",
-               "train_wall_s", "eval_wall_s", "trial_wall_s", "trial_cpu_s", "numba_threads", "torch_threads", "run_dir",
-               "host")  # fmt: skip
+               "train_wall_s", "eval_wall_s", "trial_wall_s", "trial_cpu_s",
+               "numba_threads", "torch_threads", "run_dir", "host")  # fmt: skip
 
 
 def _finite(x: Any) -> float | None:

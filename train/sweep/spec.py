@@ -240,7 +240,8 @@ def build(raw: Raw) -> tuple[SweepSpec, RaySettings]:
         kw["preset"] = _str(raw["preset"])
         if kw["preset"] not in PRESETS:
             raise ConfigError(
-                f"{raw['preset'][1]}: unknown preset {kw['preset']!r}; choose one of {', '.join(PRESETS)}"
+                f"{raw['preset'][1]}: unknown preset {kw['preset']!r}; "
+                f"choose one of {', '.join(PRESETS)}"
             )
     for key, low in (
         ("max_steps", 1),
@@ -259,7 +260,8 @@ def build(raw: Raw) -> tuple[SweepSpec, RaySettings]:
         kw["metric"] = _str(raw["metric"])
         if kw["metric"] not in SCORES:
             raise ConfigError(
-                f"{raw['metric'][1]}: unknown metric {kw['metric']!r}; choose one of {', '.join(SCORES)}"
+                f"{raw['metric'][1]}: unknown metric {kw['metric']!r}; "
+                f"choose one of {', '.join(SCORES)}"
             )
     kw["grid"], kw["sample"] = _space(raw, learner, kw.get("preset", "default"))
     spec = SweepSpec(**kw)

@@ -88,7 +88,7 @@ def ray_session(settings: RaySettings) -> Iterator[float]:
 
 
 def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
-    """ConfigError unless something listens at a ``HOST:PORT`` address (Ray would retry for minutes)."""
+    """ConfigError unless something listens at ``HOST:PORT`` (Ray would retry for minutes)."""
     from echodrive.errors import ConfigError
 
     host, sep, port = address.rpartition(":")
