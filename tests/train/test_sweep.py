@@ -221,6 +221,16 @@ def test_a_trial_scores_as_echodrive_evaluate_and_exports(sweep4, tmp_path):
     assert (tmp_path / "model" / "qtable.npz").is_file()
 
 
+def _overcommits_always() -> bool:
+    try:
+        return Path("/proc/sys/vm/overcommit_memory").read_text().strip() == "1"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(
+    _overcommits_always(), reason="vm.overcommit_memory=1 would grant the 820 GiB table"
+)
 def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
     # 30 edges make 31**7 table rows (820 GiB): valid, but no machine allocates it.
     edges = "/".join(f"{0.1 * i:.1f}" for i in range(1, 31))
