@@ -68,6 +68,8 @@ struct fil_link {
     int sensor_frame_sent; /* a SENSOR_RANGES frame a host heard just ended */
     uint8_t last_sensor_seq;
     struct ed_decoder host_rx; /* the host's bytes, judged as the firmware will (C, X records) */
+    struct ed_decoder host_peek; /* the same bytes as read from the pty, ahead of the UART */
+    int answered; /* lockstep: a MOTOR_COMMAND answering the last sensor frame was read */
 };
 
 struct fil {
@@ -93,14 +95,17 @@ int fil_link_open(struct fil *f, const char *symlink_path);
 void fil_link_attach(struct fil *f);
 void fil_link_reset(struct fil *f);
 /* Read what the host sent (queued for the UART); updates presence.
- * Returns 1 if a 0x00 (a frame end) was among the bytes read. */
+ * Returns 1 once a MOTOR_COMMAND answering the last SENSOR_RANGES frame
+ * (its answers_seq that frame's seq) has been read. */
 int fil_link_poll(struct fil *f);
 /* 1 while a host has the pty open and has settled: it hears the device. */
 int fil_link_hears(struct fil *f);
 void fil_link_push(struct fil *f);
 void fil_link_flush(struct fil *f);
 /* Read the host's bytes, waiting up to timeout_ms of wall time (0: not at
- * all) until they hold the end of a frame. Returns 1 if they do. */
+ * all) until they hold the answer to the last sensor frame. Returns 1 if
+ * they do. Other frames (a STOP of the host's watchdog, a heartbeat) are
+ * read and queued but do not end the wait. */
 int fil_link_wait_frame(struct fil *f, int timeout_ms);
 /* Wait up to timeout_ms of wall time until a host hears (present 1) or
  * until none has the pty open (present 0); returns whether that came. */

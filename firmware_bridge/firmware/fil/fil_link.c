@@ -131,6 +131,8 @@ void fil_link_attach(struct fil *f)
     l->joined = 0;
     l->xon = 0; /* until the firmware enables its receiver */
     ed_decoder_init(&l->host_rx);
+    ed_decoder_init(&l->host_peek);
+    l->answered = 0;
 }
 
 /* After an AVR reset: bytes in flight are lost and the receiver is off
@@ -142,6 +144,16 @@ void fil_link_reset(struct fil *f)
     l->frame_len = l->frame_over = 0;
     l->xon = 0;
     ed_decoder_reset(&l->host_rx);
+}
+
+/* Look for the answer to the last sensor frame among bytes just read. */
+static void peek(struct fil_link *l, const uint8_t *p, size_t n)
+{
+    struct ed_message m;
+    for (size_t i = 0; i < n; i++)
+        if (ed_decoder_feed(&l->host_peek, p[i], &m) && m.type == ED_MOTOR_COMMAND &&
+            m.u.motor.answers_seq == l->last_sensor_seq)
+            l->answered = 1;
 }
 
 static void enqueue(struct fil_link *l, const uint8_t *p, size_t n)
@@ -168,13 +180,13 @@ int fil_link_poll(struct fil *f)
 {
     struct fil_link *l = &f->link;
     uint8_t buf[1024];
-    int present = 0, frame_end = 0, heard = fil_link_hears(f);
+    int present = 0, heard = fil_link_hears(f);
     for (;;) {
         ssize_t n = read(l->master, buf, sizeof buf);
         if (n > 0) {
             present = 1;
             enqueue(l, buf, (size_t)n);
-            frame_end |= memchr(buf, 0, (size_t)n) != NULL;
+            peek(l, buf, (size_t)n);
             continue;
         }
         if (n < 0 && errno == EINTR)
@@ -192,7 +204,7 @@ int fil_link_poll(struct fil *f)
     }
     if (fil_link_hears(f) != heard)
         fil_wire_presence(f, !heard);
-    return frame_end;
+    return l->answered;
 }
 
 void fil_link_flush(struct fil *f)

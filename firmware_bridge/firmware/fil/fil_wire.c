@@ -43,6 +43,7 @@ static void report_frame(struct fil *f)
     if (m.type == ED_SENSOR_RANGES && heard) {
         l->sensor_frame_sent = 1; /* lockstep: the host may answer it now */
         l->last_sensor_seq = m.seq;
+        l->answered = 0;
     }
 }
 
