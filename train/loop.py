@@ -61,14 +61,22 @@ class _Run:
     def __init__(self, readings: Readings, wall_s: float, env_steps: int) -> None:
         self.readings = readings
         self.wall_offset_s = wall_s
-        self.started = time.monotonic()
+        self.started: float | None = None  # [s] monotonic start of the clock; None: stopped
         self.env_steps = env_steps
         self.pending: list[EpisodeRecord] = []
         self.loss_sum = 0.0
         self.loss_n = 0
 
+    def start_clock(self) -> None:
+        self.started = time.monotonic()
+
+    def stop_clock(self) -> None:
+        """Freeze ``wall_s()`` at its value now."""
+        self.wall_offset_s, self.started = self.wall_s(), None
+
     def wall_s(self) -> float:
-        return self.wall_offset_s + time.monotonic() - self.started
+        running = 0.0 if self.started is None else time.monotonic() - self.started
+        return self.wall_offset_s + running
 
     def state(self, rng: np.random.Generator) -> dict[str, Any]:
         return {
@@ -256,6 +264,11 @@ def train_run(
     else:  # a new run, or one killed before its first checkpoint: no rows count yet
         truncate_metrics(run_dir / METRICS_FILE, 0)
         run = _Run(Readings(forward_step_m(config["scenario"])), 0.0, 0)
+    if run.readings.episodes >= budget:  # resumed when complete: nothing to train, no time to add
+        summary = summarize(config, run, interrupted=False)
+        write_json_atomic(run_dir / SUMMARY_FILE, summary)
+        return summary
+    run.start_clock()
     env = UrbanVectorEnv(
         hp.num_envs,
         config["scenario"],
@@ -300,6 +313,7 @@ def train_run(
     finally:
         bar.close()
         env.close()
+    run.stop_clock()  # the last checkpoint and summary.json report the same wall time
     _save(run_dir, config, learner, run, rng)
     summary = summarize(config, run, interrupted=interrupted)
     write_json_atomic(run_dir / SUMMARY_FILE, summary)
