@@ -176,6 +176,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     """Train a new run, or ``--resume`` one; Ctrl-C saves a checkpoint and exits 0."""
     from echodrive.atomic import write_json_atomic
     from echodrive.errors import ConfigError
+    from echodrive.paths import output_dir
     from echodrive.train.checkpoint import CONFIG_FILE, checkpoint_file
     from echodrive.train.loop import train_run
 
@@ -185,13 +186,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.resume:
         config, changed = _resume_config(args)
     else:
-        if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        if out.is_dir() and any(out.iterdir()):
             raise ConfigError(
                 f"{out}: already exists and is not empty; use --resume to "
                 "continue it or choose a new --out"
             )
         config, changed = _new_config(args), True
-        out.mkdir(parents=True, exist_ok=True)
+    output_dir(out, "--out")  # created, or checked writable, before any training
     if changed:
         write_json_atomic(out / CONFIG_FILE, config)
 

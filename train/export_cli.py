@@ -8,6 +8,7 @@ the command.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -59,16 +60,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def cmd_export(args: argparse.Namespace) -> int:
     """Run the export and print file sizes and parity figures."""
     from echodrive.deploy.model_format import REPORT_FILE
+    from echodrive.paths import output_dir
     from echodrive.train.export import export_run
 
-    report = export_run(
-        args.run_dir,
-        args.out,
-        formats=tuple(args.formats or ()),
-        parity_count=args.parity_states,
-        seed=args.parity_seed,
-        header_q_values=args.header_q_values,
-    )
+    created = not args.out.exists()
+    output_dir(args.out, "--out")  # a file in the way or no write access: refused before torch
+    try:
+        report = export_run(
+            args.run_dir,
+            args.out,
+            formats=tuple(args.formats or ()),
+            parity_count=args.parity_states,
+            seed=args.parity_seed,
+            header_q_values=args.header_q_values,
+        )
+    except BaseException:
+        if created:
+            with contextlib.suppress(OSError):
+                args.out.rmdir()  # only if the failed export left nothing in it
+        raise
     _warn_untrained(report["parity"])
     if args.json:
         print(json.dumps(report, indent=2, sort_keys=True))

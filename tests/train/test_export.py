@@ -289,5 +289,21 @@ def test_out_is_a_file(runs, tmp_path):
     out = tmp_path / "file"
     out.write_text("keep me")
     done = _cli("export", runs["q-learning"], "--out", out)
-    assert done.returncode == 2 and "is not a folder" in done.stderr
+    assert done.returncode == 2 and f"--out {out}: {out} is a file, not a folder" in done.stderr
     assert out.read_text() == "keep me"
+
+
+@pytest.mark.parametrize("kind", ["file-in-the-way", "unwritable-parent"])
+def test_unwritable_out_exits_2_naming_the_path(runs, tmp_path, kind):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("keep me")
+    if kind == "file-in-the-way":
+        out, reason = notes / "m", f"{notes} is a file, not a folder"
+    else:
+        out, reason = Path("/proc/echodrive-model"), "cannot create /proc/echodrive-model"
+    done = _cli("export", runs["q-learning"], "--out", out)
+    assert done.returncode == 2, done.stderr
+    message = done.stderr.strip()
+    assert "\n" not in message and "Traceback" not in message
+    assert message.startswith(f"echodrive: error: --out {out}: ") and reason in message
+    assert notes.read_text() == "keep me"

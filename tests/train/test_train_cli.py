@@ -155,6 +155,45 @@ def test_resume_of_foreign_or_corrupt_folders_exits_2_and_touches_nothing(tiny_r
     assert proc.returncode == 2 and "differs" in proc.stderr
 
 
+def _bad_out(kind: str, tmp_path: Path) -> tuple[Path, str]:
+    """An --out that cannot be written and the reason the error must give."""
+    notes = tmp_path / "notes.txt"
+    notes.write_text("keep me\n")
+    if kind == "file-in-the-way":
+        return notes / "run", f"{notes} is a file, not a folder"
+    if kind == "a-file":
+        return notes, f"{notes} is a file, not a folder"
+    return Path("/proc/echodrive-run"), "cannot create /proc/echodrive-run"
+
+
+@pytest.mark.parametrize("kind", ["file-in-the-way", "a-file", "unwritable-parent"])
+def test_unwritable_out_exits_2_naming_the_path(tmp_path, kind):
+    out, reason = _bad_out(kind, tmp_path)
+    proc = run_cli("train", "--algo", "sarsa", "--iterations", "5", "--out", out, "--no-progress")
+    assert proc.returncode == 2, proc.stderr
+    message = proc.stderr.strip()
+    assert "\n" not in message and "Traceback" not in message
+    assert message.startswith(f"echodrive: error: --out {out}: ") and reason in message
+    assert (tmp_path / "notes.txt").read_text() == "keep me\n"
+
+
+def test_resume_of_a_complete_run_adds_no_wall_time(tiny_runs, tiny_iterations, tmp_path):
+    import shutil
+
+    run = tmp_path / "complete"
+    shutil.copytree(tiny_runs["q-learning"], run)
+    before = json.loads((run / "summary.json").read_text())
+    metrics = (run / "metrics.csv").read_bytes()
+    assert before["complete"]
+    for _ in range(2):
+        proc = run_cli("train", "--resume", "--out", str(run), "--no-progress", "--json")
+        assert proc.returncode == 0, proc.stderr
+        assert json.loads(proc.stdout)["wall_s"] == before["wall_s"]
+    assert json.loads((run / "summary.json").read_text()) == before
+    assert (run / "metrics.csv").read_bytes() == metrics
+    assert before["iterations_done"] == tiny_iterations
+
+
 def _rows_without_wall_time(run: Path) -> list[dict[str, str]]:
     with open(run / "metrics.csv", newline="") as f:
         return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
