@@ -114,7 +114,7 @@ def _interactive(args: argparse.Namespace) -> int:
         raise EchodriveError(f"{problem}; write a picture instead: {_screenshot_hint(args)}")
     policy = _policy(args)
     env = UrbanEnv(_scenario(args, policy))
-    driver = "you" if policy is None else policy.name
+    driver = "you" if policy is None else args.model or policy.name
     window = Window(env, seed=args.seed, policy=policy.act_batch if policy else None, driver=driver)
     print(f"echodrive sim: {driver} driving; h in the window lists the keys, q quits")
     window.run()
