@@ -49,6 +49,16 @@ def test_window_without_a_display_says_so_and_points_at_screenshot():
     assert "echodrive sim --policy rule --seed 3 --steps 100 --screenshot FILE.png" in line
 
 
+def test_window_on_a_display_that_cannot_be_opened_exits_2_instead_of_running_unseen():
+    env = {**NO_DISPLAY, "DISPLAY": ":31999"}  # no X server listens there
+    res = run_cli("sim", env=env, timeout=120)
+    assert res.returncode == 2, res.stderr
+    assert "Traceback" not in res.stderr
+    line = res.stderr.strip().splitlines()[-1]
+    assert line.startswith("echodrive: error: ")
+    assert "echodrive sim --policy rule --steps 100 --screenshot FILE.png" in line
+
+
 def test_screenshot_of_an_exported_model_drives_with_it(tmp_path):
     from echodrive.testing.models import train_and_export
 
