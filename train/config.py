@@ -70,8 +70,9 @@ class RewardShaping:
     The paper rewards +5 per step alive and -500 per crash (Section III-A,
     the scenario's ``reward_step`` and ``reward_crash``). In a world whose
     traffic yields, that pays a parked car as well as a driving one, so the
-    default adds a term for progress along the lanes (``info["progress_m"]``,
-    negative against a lane's direction). ``--preset paper`` adds nothing.
+    default (``DRIVING_REWARD``) adds a term for progress along the lanes
+    (``info["progress_m"]``, negative against a lane's direction) and a cost
+    per step. ``--preset paper`` adds nothing.
     """
 
     progress_per_m: float = 0.0  # [reward / m] of progress along the lane this step
@@ -113,6 +114,13 @@ class RewardShaping:
 
 #: No shaping: the paper's reward exactly.
 PAPER_REWARD = RewardShaping()
+#: The default shaping: 36 per metre of progress (+10 for a step of FORWARD
+#: along a lane) and -5 per step, which cancels the paper's +5 for staying
+#: alive, so parking earns nothing and a crash still costs 500. Measured in
+#: urban, MLP-SARSA over 17,500 episodes: F1 with progress 0.83 (per-episode
+#: F1 0.91); without a progress term a car that parks is paid as well as one
+#: that drives, and the learners park or circle.
+DRIVING_REWARD = RewardShaping(progress_per_m=36.0, step=-5.0)
 
 
 #: Tabular bin edges [m] from the car's body: "danger" below 0.3 m (one 0.28 m
@@ -135,7 +143,7 @@ class TabularHyperparameters:
     num_envs: int = 128  # parallel episodes in the vector env
     #: Bin edges [m]; (len + 1) ** 7 states (4 bins -> 16,384 table rows).
     bin_edges_m: tuple[float, ...] = TABULAR_BIN_EDGES_M
-    reward: RewardShaping = PAPER_REWARD
+    reward: RewardShaping = DRIVING_REWARD
     #: Initial Q of FORWARD, LEFT and RIGHT; STOP starts at 0 (see ``INITIAL_Q_MOVE``).
     initial_q_move: float = 0.0  # [reward units]
 
@@ -193,7 +201,7 @@ class MlpHyperparameters:
     lr_anneal: bool = True
     lr_floor: float = 0.05
     torch_threads: int = 1
-    reward: RewardShaping = PAPER_REWARD
+    reward: RewardShaping = DRIVING_REWARD
     #: Initial Q of FORWARD, LEFT and RIGHT (the output biases); STOP starts at 0.
     initial_q_move: float = 0.0  # [reward units]
     #: Factor on the last layer's initial weights: small, so the biases' prior
@@ -229,14 +237,15 @@ class MlpHyperparameters:
 
 
 #: Preset name -> hyperparameters. The tabular learners use Algorithm 1's
-#: values under both presets.
+#: values under both presets; ``paper`` drops the reward shaping.
 TABULAR_PRESETS: dict[str, TabularHyperparameters] = {
     "default": TabularHyperparameters(),
-    "paper": TabularHyperparameters(),
+    "paper": TabularHyperparameters(reward=PAPER_REWARD),
 }
 MLP_PRESETS: dict[str, MlpHyperparameters] = {
     "default": MlpHyperparameters(),
-    "paper": MlpHyperparameters(learning_rate=0.9, discount=0.1),  # Table 2, literally
+    # Table 2, literally, and the paper's reward
+    "paper": MlpHyperparameters(learning_rate=0.9, discount=0.1, reward=PAPER_REWARD),
 }
 
 
