@@ -285,8 +285,8 @@ def hyperparameters_from_json(cls: type[H], data: Any, source: str, algo: str) -
     try:
         if "epsilon" in kwargs:
             kwargs["epsilon"] = EpsilonSchedule(**kwargs["epsilon"])
-        if "reward" in kwargs:
-            kwargs["reward"] = RewardShaping(**kwargs["reward"])
+        # A config.json written before reward shaping existed trained on the paper's reward.
+        kwargs["reward"] = RewardShaping(**kwargs["reward"]) if "reward" in kwargs else PAPER_REWARD
         if "bin_edges_m" in kwargs:
             kwargs["bin_edges_m"] = tuple(float(e) for e in kwargs["bin_edges_m"])
         hp = cls(**kwargs)

@@ -290,3 +290,25 @@ def test_crashes_are_kept_apart_and_drawn_at_their_share_of_each_minibatch():
     batch = learner.sample()
     assert len(batch.actions) == 8
     assert batch.terminated[-2:].all()  # 0.25 * 8 = 2 rows from the crash buffer
+
+
+def test_default_preset_shapes_for_driving_and_paper_preset_does_not():
+    from echodrive.train.config import DRIVING_REWARD, PAPER_REWARD
+
+    for algo in ALGOS:
+        spec = learner_spec(algo)
+        assert spec.default_hyperparameters("default").reward == DRIVING_REWARD
+        assert spec.default_hyperparameters("paper").reward == PAPER_REWARD
+    # FORWARD along a lane (0.278 m a step) earns more than standing still, which earns nothing.
+    shaped = DRIVING_REWARD.shaped(np.array([5.0, 5.0]), np.array([10 / 36, 0.0]), None)
+    assert shaped[0] == pytest.approx(10.0) and shaped[1] == 0.0
+
+
+def test_a_config_without_reward_reads_back_with_the_papers_reward():
+    from echodrive.train.config import PAPER_REWARD
+
+    for algo in ALGOS:
+        spec = learner_spec(algo)
+        data = hyperparameters_to_json(spec.default_hyperparameters())
+        del data["reward"]
+        assert spec.hyperparameters_from_json(data, "config.json").reward == PAPER_REWARD
