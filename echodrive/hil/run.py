@@ -33,12 +33,15 @@ from echodrive.firmware_bridge.wire import DEFAULT_BAUD, LinkKind
 
 __all__ = ["HilSpec", "cli_command", "merge_summaries", "run_hil"]
 
-LINGER_TIMEOUT_S = 2.0  # [s] a device whose step budget is spent exits this soon after the host
+#: [s] a device whose step budget is spent exits by itself after the host; it
+#: needs well under a second, but its interpreter's exit took over 2 s on a
+#: machine loaded 5x over its cores, and a SIGTERM then kills it mid-exit.
+LINGER_TIMEOUT_S = 15.0
 #: [ms] lockstep reply timeout without faults: every answer comes, so the wait only
-#: has to outlast scheduling stalls of a loaded machine (stalls of 0.4 s were seen
-#: with two cores shared by five busy processes; with faults each lost exchange
-#: costs the device's own, shorter, default).
-FAULT_FREE_REPLY_TIMEOUT_MS = 1000.0
+#: has to outlast scheduling stalls of a loaded machine (over 1 s was seen with two
+#: cores under a load of 28; with faults each lost exchange costs the device's
+#: own, shorter, default).
+FAULT_FREE_REPLY_TIMEOUT_MS = 3000.0
 
 #: ``--link-kind`` word of ``echodrive emulate`` for each kind it offers.
 _CLI_WORD = {kind: word for word, kind in CLI_LINK_KINDS.items()}
