@@ -95,7 +95,7 @@ def policy_from_model_file(path: str | Path) -> GreedyPolicy:
     scenario = meta.get("scenario") if isinstance(meta, dict) else None
     scenario_hash = meta.get("scenario_hash") if isinstance(meta, dict) else None
     kind = str(getattr(policy, "kind", Path(path).suffix.lstrip(".")))
-    algo = meta.get("algo") if isinstance(meta, dict) else None
+    algo = meta.get("algorithm") if isinstance(meta, dict) else None
     name = f"{algo} ({kind})" if algo else kind
     return GreedyPolicy(name, str(path), scenario, scenario_hash, policy.act_batch)
 

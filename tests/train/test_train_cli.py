@@ -72,6 +72,8 @@ def test_evaluating_the_exported_model_equals_evaluating_the_run(tiny_runs, tmp_
         assert proc.returncode == 0, proc.stderr
         results.append(json.loads(proc.stdout))
     assert results[0]["episodes"] == results[1]["episodes"]
+    # The exported model is named by the algorithm its metadata records.
+    assert results[1]["policy"].startswith(f"{algo} (")
 
 
 def test_evaluate_baseline_with_free_drive_matches_single_env_episodes():
