@@ -74,13 +74,24 @@ def ray_session(settings: RaySettings) -> Iterator[float]:
         "log_to_driver": False,  # trials' output stays in Ray's session logs
         "logging_level": logging.WARNING,
     }
-    if settings.address is None:
+    address = settings.address
+    if address is None:
+        # "local" always starts a new Ray: None would join whatever RAY_ADDRESS or
+        # the last `ray start` on this machine names (even a cluster that is gone).
+        address = "local"
         kwargs["num_cpus"] = settings.num_cpus or os.cpu_count() or 1
     started = time.monotonic()
     try:
-        ray.init(address=settings.address, **kwargs)
+        ray.init(address=address, **kwargs)
     except ConnectionError as exc:
         raise EchodriveError(f"--address {settings.address}: {exc}") from None
+    except Exception as exc:  # Ray raises a bare Exception when its node does not come up
+        if settings.address is not None:
+            raise
+        raise EchodriveError(
+            f"the local Ray did not start ({' '.join(str(exc).split())}); "
+            "a very busy machine can delay it past Ray's timeout: try again"
+        ) from None
     try:
         yield time.monotonic() - started
     finally:
