@@ -10,8 +10,10 @@ say which and refuse before it writes anything.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
+import re
 import subprocess
 from pathlib import Path
 
@@ -178,6 +180,49 @@ def test_train_and_evaluate_describe_themselves():
         help_text = " ".join(run_cli(command, "--help", timeout=120).stdout.split())
         usage_end = help_text.index("options:")
         assert phrase in help_text[:usage_end], command
+
+
+def _parsers(parser: argparse.ArgumentParser, path: tuple[str, ...] = ("echodrive",)):
+    """Every (sub)parser below ``parser``: (command path, parser, its help in the listing)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            listed = {choice.dest: choice.help for choice in action._choices_actions}
+            for name, sub in action.choices.items():
+                yield (*path, name), sub, listed.get(name)
+                yield from _parsers(sub, (*path, name))
+
+
+def test_every_command_and_every_option_has_help():
+    commands = list(_parsers(cli.build_parser()))
+    assert {("echodrive", "quickstart"), ("echodrive", "bench", "runtime")} <= {
+        path for path, _, _ in commands
+    }
+    for path, parser, listed in commands:
+        assert (listed or "").strip(), f"{' '.join(path)}: no help in the listing"
+        for action in parser._actions:
+            if isinstance(action, argparse._HelpAction | argparse._SubParsersAction):
+                continue
+            name = "/".join(action.option_strings) or action.dest
+            assert (action.help or "").strip(), f"{' '.join(path)} {name}: no help"
+
+
+@pytest.mark.parametrize("command", ["hil", "quickstart", "emulate"])
+def test_the_whole_loop_commands_describe_themselves(command):
+    (parser,) = [p for path, p, _ in _parsers(cli.build_parser(command)) if path[-1] == command]
+    assert len((parser.description or "").split()) >= 20, parser.description
+
+
+def test_quickstart_help_names_every_file_the_readme_says_it_writes():
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    table = readme.split("| under `runs/quickstart/` |")[1].split("\n\n")[0]
+    written = re.findall(r"^\| ([^|]*) \|", table, flags=re.MULTILINE)  # first cells
+    names = [n for cell in written for n in re.findall(r"`([^`]+)`", cell)]
+    assert "model/policy.onnx" in names and "plots/mlp_loss.png" in names
+    out = run_cli("quickstart", "--help", timeout=120)
+    assert out.returncode == 0, out.stderr
+    for name in names:
+        assert name in out.stdout, name
+    assert "(default runs/quickstart)" in " ".join(out.stdout.split())
 
 
 def test_a_missing_module_of_an_extra_is_one_line_naming_the_extra(monkeypatch, capsys):

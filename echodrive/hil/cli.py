@@ -70,12 +70,53 @@ def _num(x) -> str:
     return "n/a" if x is None else f"{x:.0f}"
 
 
+QUICKSTART_ITERATIONS = 8000  # episodes: ~2 minutes of MLP-SARSA training measured here
+#: The drive's first episode seed: held out, as evaluate's default seeds (training's
+#: episodes use seeds from 1,000,000 up).
+QUICKSTART_HIL_SEED = 10_000
+HIL_DESCRIPTION = (
+    "Run the whole loop on this machine: a device (the emulator, or the firmware on simavr "
+    "with --device firmware) and `echodrive run` as two processes over a pty, lockstep "
+    "unless --realtime; prints the merged summary, JSON with --json; --out keeps the "
+    "summaries and telemetry."
+)
+QUICKSTART_DESCRIPTION = """\
+Try the whole pipeline in a few minutes: train MLP-SARSA in the simulator,
+export it to policy.onnx, drive it against the device emulator over a pty in
+lockstep, and plot the run.
+
+It writes under --out:
+  train/                     the training run (config.json, metrics.csv,
+                             checkpoint.pt, summary.json); a second quickstart
+                             continues this run rather than starting over
+  model/policy.onnx          the exported model, the file the car loads
+  model/export_report.json   the export's parity check (ONNX against torch)
+  hil/telemetry.jsonl        the drive, one JSON record per control cycle
+  hil/emulator_summary.json, hil/runtime_summary.json
+                             what the emulator and the runtime each counted
+  hil/emulator.log, hil/runtime.log
+                             the two processes' output
+  quickstart_summary.json    the merged summary, the table printed at the end
+  hil_ranges_actions.png     the seven ranges and the actions over the drive
+  plots/f1.png, plots/mlp_loss.png, plots/distance.png
+                             training curves: F1, the MLP's loss, distance
+"""
+
+
 def register(subparsers) -> None:
     hil = subparsers.add_parser(
-        "hil", help="run the device (emulator or firmware on simavr) + runtime over a pty"
+        "hil",
+        help="run the device (emulator or firmware on simavr) + runtime over a pty",
+        description=HIL_DESCRIPTION,
     )
     hil.add_argument("--model", type=Path, required=True, help="policy.onnx or qtable.npz")
-    hil.add_argument("--link-kind", choices=tuple(CLI_LINK_KINDS), default="serial")
+    hil.add_argument(
+        "--link-kind",
+        choices=tuple(CLI_LINK_KINDS),
+        default="serial",
+        help="the wire between the two processes: serial (COBS frames) or can (through an "
+        "emulated slcan USB-CAN adapter) (default serial)",
+    )
     hil.add_argument(
         "--device",
         choices=DEVICES,
@@ -95,12 +136,40 @@ def register(subparsers) -> None:
     )
     hil.set_defaults(func=hil_command)
     qs = subparsers.add_parser(
-        "quickstart", help="train MLP-SARSA briefly, export to ONNX, run HIL"
+        "quickstart",
+        help="train MLP-SARSA briefly, export to ONNX, run HIL",
+        description=QUICKSTART_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    qs.add_argument("--out", type=Path, default=Path("runs/quickstart"))
-    qs.add_argument("--iterations", type=int, default=QUICKSTART_ITERATIONS)
-    qs.add_argument("--steps", type=int, default=2000)
-    qs.add_argument("--seed", type=int, default=0)
+    qs.add_argument(
+        "--out",
+        type=Path,
+        default=Path("runs/quickstart"),
+        metavar="DIR",
+        help="folder for everything listed above (default %(default)s)",
+    )
+    qs.add_argument(
+        "--iterations",
+        type=int,
+        default=QUICKSTART_ITERATIONS,
+        metavar="N",
+        help="training episodes (default %(default)s, about 2 minutes)",
+    )
+    qs.add_argument(
+        "--steps",
+        type=int,
+        default=2000,
+        metavar="N",
+        help="control cycles of the drive against the emulator (default %(default)s)",
+    )
+    qs.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        metavar="N",
+        help="the training run's seed (default %(default)s); the drive's episodes use the "
+        f"held-out seeds from {QUICKSTART_HIL_SEED} on",
+    )
     qs.set_defaults(func=quickstart_command)
 
 
@@ -129,9 +198,6 @@ def hil_command(args: argparse.Namespace) -> int:
     return 0
 
 
-QUICKSTART_ITERATIONS = 8000  # episodes: ~2 minutes of MLP-SARSA training measured here
-
-
 def _step(title: str, cmd: list[str]) -> None:
     """Run one quickstart command in the foreground; EchodriveError if it fails."""
     print(f"\n== {title}: {' '.join(cmd[2:])}", flush=True)
@@ -156,7 +222,8 @@ def quickstart_command(args: argparse.Namespace) -> int:
     _step("export", cli_command("export", str(train_dir), "--out", str(model_dir)))
     print(f"\n== hil: {args.steps} steps over a pty serial link", flush=True)
     summary = run_hil(
-        HilSpec(model=model_dir / "policy.onnx", steps=args.steps, seed=10_000), hil_dir
+        HilSpec(model=model_dir / "policy.onnx", steps=args.steps, seed=QUICKSTART_HIL_SEED),
+        hil_dir,
     )
     plot = out / "hil_ranges_actions.png"
     subprocess.run(cli_command("telemetry", "summarize", str(hil_dir / "telemetry.jsonl"), "--plot", str(plot)),

@@ -30,7 +30,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "disconnects. Exits 0 on SIGTERM/SIGINT or after --episodes episodes."
         ),
     )
-    p.add_argument("--link-kind", choices=tuple(defaults.CLI_LINK_KINDS), default="serial")
+    p.add_argument(
+        "--link-kind",
+        choices=tuple(defaults.CLI_LINK_KINDS),
+        default="serial",
+        help="the wire: serial (COBS frames with CRC-16) or can (CAN frames through an "
+        "emulated slcan USB-CAN adapter) (default serial)",
+    )
     p.add_argument(
         "--device",
         choices=defaults.DEVICES,
@@ -54,13 +60,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--mode",
         choices=tuple(m.value for m in defaults.Mode),
         default=defaults.Mode.LOCKSTEP.value,
+        help="lockstep: the world steps once per answered frame, deterministic for a seed "
+        "and as fast as the link allows; realtime: a step every 0.1 s of wall clock with "
+        "HC-SR04 timing and wire pacing (default lockstep)",
     )
     p.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED+i (default 0)")
     p.add_argument(
         "--faults", default="", help="fault spec, e.g. drop=0.01,flip=0.001 (docs/emulator.md)"
     )
     p.add_argument("--render", action="store_true", help="draw the world with pygame")
-    p.add_argument("--scenario", default=defaults.DEFAULT_SCENARIO)
+    p.add_argument(
+        "--scenario",
+        default=defaults.DEFAULT_SCENARIO,
+        help="the simulated world's scenario by name, as in `echodrive train --scenario` "
+        f"(default {defaults.DEFAULT_SCENARIO}; docs/simulator.md lists them)",
+    )
     p.add_argument("--episodes", type=int, default=None, help="exit 0 after K episodes")
     p.add_argument(
         "--steps",
