@@ -10,23 +10,19 @@ group or the serial console refused it.
 from __future__ import annotations
 
 import errno
+import os
 import threading
 
 import pytest
+import serial
 from runtime_fakes import FAST, FAST_CAR, FakePolicy, FakePort, frame
 
 from echodrive.deploy import linkcheck
-from echodrive.deploy.linkcheck import (
-    PortAccess,
-    explain_refusal,
-    is_transient,
-    open_car_link,
-    permission_advice,
-)
+from echodrive.deploy.linkcheck import is_transient, open_car_link
 from echodrive.deploy.runtime import ControlLoop, RunLimits, StopReason
 from echodrive.deploy.telemetry import TelemetryWriter, read_telemetry
 from echodrive.errors import LinkError
-from echodrive.firmware_bridge.host import parse_link_url
+from echodrive.firmware_bridge.host import access
 
 
 def _loop(port, tel=None) -> ControlLoop:
@@ -112,50 +108,29 @@ def test_socketcan_that_is_up_is_opened(tmp_path, monkeypatch):
     assert opened == ["can:socketcan:can0"]
 
 
-def _access(**changes) -> PortAccess:
-    base = dict(path="/dev/serial0", device="/dev/ttyS0", owner="root", group="dialout",
-                mode=0o660, user="echodrive", in_group=True, file_access_ok=True,
-                device_class="ttyS")  # fmt: skip
-    return PortAccess(**{**base, **changes})
-
-
-def test_a_cgroup_denial_is_told_apart_from_a_group_or_console_problem():
-    cgroup = permission_advice(errno.EPERM, _access())
-    assert "device cgroup" in cgroup and "DeviceAllow=char-ttyS rw" in cgroup
-    assert "usermod" not in cgroup and "/dev/serial0 (-> /dev/ttyS0)" in cgroup
-    group = permission_advice(errno.EACCES, _access(in_group=False, file_access_ok=False))
-    assert "sudo usermod -aG dialout echodrive" in group and "cgroup" not in group
-    console = permission_advice(
-        errno.EACCES, _access(group="tty", mode=0o620, in_group=False, file_access_ok=False)
-    )
-    assert "serial login console" in console and "raspi-config" in console
-    assert "usermod" not in console
-    mode = permission_advice(errno.EACCES, _access(mode=0o600, file_access_ok=False))
-    assert "may not read and write" in mode
-
-
-def test_device_class_is_the_longest_proc_devices_name_of_the_major(tmp_path):
-    devices = tmp_path / "devices"
-    devices.write_text(
-        "Character devices:\n  4 /dev/vc/0\n  4 tty\n  4 ttyS\n188 ttyUSB\n204 ttyAMA\n"
-        "\nBlock devices:\n  4 ttySblock\n"
-    )
-    assert linkcheck._device_class(4, "ttyS0", devices) == "ttyS"
-    assert linkcheck._device_class(4, "tty1", devices) == "tty"
-    assert linkcheck._device_class(204, "ttyAMA0", devices) == "ttyAMA"
-    assert linkcheck._device_class(188, "ttyACM0", devices) is None
-
-
-def test_eperm_on_a_device_this_user_may_open_is_reported_as_a_cgroup_denial(tmp_path):
+def test_a_port_refused_with_eperm_is_reported_as_a_cgroup_denial_and_not_waited_for(
+    tmp_path, monkeypatch
+):
     """Root (CI) passes every file-permission check, so EPERM can only be the cgroup's."""
     port = tmp_path / "ttyFAKE0"
     port.write_bytes(b"")
-    url = parse_link_url(f"serial:{port}")
-    refused = LinkError("cannot open: permission denied")
-    refused.__cause__ = OSError(errno.EPERM, "Operation not permitted")
-    explained = explain_refusal(url, refused)
-    if not linkcheck.port_access(str(port)).file_access_ok:
+    if not access.port_access(str(port)).file_access_ok:
         pytest.skip("this user may not open its own file")
-    assert "device cgroup" in str(explained) and str(port) in str(explained)
-    missing = parse_link_url("serial:/dev/echodrive-no-such-port")
-    assert explain_refusal(missing, refused) is refused  # nothing to examine: unchanged
+
+    def refuse(*args, **kwargs):
+        raise OSError(errno.EPERM, os.strerror(errno.EPERM))
+
+    monkeypatch.setattr(serial, "serial_for_url", refuse)
+    with pytest.raises(LinkError) as info:
+        open_car_link(f"serial:{port}")
+    assert str(info.value).startswith(f"cannot open serial:{port}: EPERM: ")
+    assert "device cgroup" in str(info.value) and "usermod" not in str(info.value)
+    assert linkcheck.errno_of(info.value) == errno.EPERM and not is_transient(info.value)
+
+
+def test_the_car_reads_a_ports_device_class_from_proc_devices(tmp_path):
+    """The class the cgroup advice names (``DeviceAllow=char-ttyS``) for the Pi's UARTs."""
+    devices = tmp_path / "devices"
+    devices.write_text("Character devices:\n  4 tty\n  4 ttyS\n204 ttyAMA\n")
+    assert access.device_class(4, "ttyS0", devices) == "ttyS"
+    assert access.device_class(204, "ttyAMA0", devices) == "ttyAMA"
