@@ -225,6 +225,14 @@ def test_quickstart_help_names_every_file_the_readme_says_it_writes():
     assert "(default runs/quickstart)" in " ".join(out.stdout.split())
 
 
+def test_quickstart_help_keeps_its_list_and_wraps_the_bare_install_note(bare):
+    out = run_cli("quickstart", "--help", env={**bare, "COLUMNS": "80"}, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "\n  model/policy.onnx          the exported model" in out.stdout
+    assert "pip install 'echodrive[train]'" in " ".join(out.stdout.split())
+    assert max(len(line) for line in out.stdout.splitlines()) <= 80
+
+
 def test_a_missing_module_of_an_extra_is_one_line_naming_the_extra(monkeypatch, capsys):
     import echodrive.deploy.cli
 

@@ -103,6 +103,20 @@ It writes under --out:
 """
 
 
+class _ListFormatter(argparse.HelpFormatter):
+    """Fills prose paragraphs to the terminal's width; keeps a paragraph with indented lines
+    (a list) as written."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        paragraphs = []
+        for par in text.split("\n\n"):
+            if "\n " in par:
+                paragraphs.append("\n".join(indent + line for line in par.splitlines()))
+            else:
+                paragraphs.append(super()._fill_text(par, width, indent))
+        return "\n\n".join(paragraphs)
+
+
 def register(subparsers) -> None:
     hil = subparsers.add_parser(
         "hil",
@@ -139,7 +153,7 @@ def register(subparsers) -> None:
         "quickstart",
         help="train MLP-SARSA briefly, export to ONNX, run HIL",
         description=QUICKSTART_DESCRIPTION,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=_ListFormatter,
     )
     qs.add_argument(
         "--out",
