@@ -3,7 +3,8 @@
 ``echodrive bench sweep --json`` runs ``--trials`` identical small trials
 (one config, one seed, ``num_samples`` copies) twice through the sweep's own
 code path on one local Ray: one after another (``max_concurrent=1``), then
-one per CPU. It prints one JSON object with both wall times and their ratio
+one per CPU; ``--rounds R`` alternates the two R times and keeps each one's
+fastest. It prints one JSON object with both wall times and their ratio
 (goal: at least ``GOAL_SPEEDUP`` on two cores); apart from them, Ray's
 start-up and shut-down times and one warm-up trial run first (numba fills
 its compile cache); beside them, the trials' own training and evaluation
@@ -31,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--algo", default="q-learning", help="learner of the trials")
     parser.add_argument("--iterations", type=int, default=6000, help="episodes per trial")
     parser.add_argument("--trials", type=int, default=4, help="identical trials per run")
+    parser.add_argument(
+        "--rounds", type=int, default=1, help="alternate both runs this often; the fastest counts"
+    )
     parser.add_argument("--eval-seeds", default="10000-10003", help="held-out seeds per trial")
     parser.add_argument("--free-drive", action="store_true", help="add the continuing drives")
     parser.add_argument("--num-cpus", type=int, help="CPUs of the local Ray (default: all)")
@@ -65,6 +69,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.trials < 2:
         raise ConfigError(f"--trials must be at least 2, got {args.trials}")
+    if args.rounds < 1:
+        raise ConfigError(f"--rounds must be at least 1, got {args.rounds}")
     root = args.out.resolve() if args.out else Path(tempfile.mkdtemp(prefix="echodrive-bench-"))
     raw = {
         "algo": (args.algo, "--algo"),
@@ -79,16 +85,23 @@ def run(args: argparse.Namespace) -> int:
     base, settings = build(raw)
     cpus = settings.num_cpus or os.cpu_count() or 1
     load_before = os.getloadavg()
-    runs: dict[str, tuple[float, list[Any]]] = {}
+    runs: dict[str, tuple[float, list[Any]]] = {}  # each mode's fastest round
+    walls: dict[str, list[float]] = {"sequential": [], "parallel": []}
     try:
         with ray_session(settings) as ray_start_s:
             # One trial first, untimed in the ratio: numba compiles the kernels into
             # its disk cache (after any change to sim/), which later trials only load.
             warmup = dataclasses.replace(base, out=root / "warmup", num_samples=1)
             warmup_s = _timed_run(warmup, dataclasses.replace(settings, max_concurrent=1))[0]
-            for mode, limit in (("sequential", 1), ("parallel", None)):
-                spec = dataclasses.replace(base, out=root / mode)
-                runs[mode] = _timed_run(spec, dataclasses.replace(settings, max_concurrent=limit))
+            # Alternating rounds meet the same outside load; the fastest of each is
+            # the one least slowed by other work on the machine.
+            for r in range(args.rounds):
+                for mode, limit in (("sequential", 1), ("parallel", None)):
+                    spec = dataclasses.replace(base, out=root / f"{mode}-{r}")
+                    run = _timed_run(spec, dataclasses.replace(settings, max_concurrent=limit))
+                    walls[mode].append(run[0])
+                    if mode not in runs or run[0] < runs[mode][0]:
+                        runs[mode] = run
             stopping = time.monotonic()
         ray_shutdown_s = time.monotonic() - stopping
     finally:
@@ -102,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
         "algo": args.algo,
         "iterations": args.iterations,
         "trials": args.trials,
+        "rounds": args.rounds,
         "eval_seeds": args.eval_seeds,
         "free_drive": args.free_drive,
         "cpus": cpus,
@@ -112,6 +126,7 @@ def run(args: argparse.Namespace) -> int:
         "sequential_wall_s": seq_s,
         "parallel_wall_s": par_s,
         "speedup": seq_s / par_s,
+        "round_wall_s": walls,
         "goal_speedup": GOAL_SPEEDUP,
         "goal_met": seq_s / par_s >= GOAL_SPEEDUP,
         "trial_times_s": {
