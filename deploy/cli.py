@@ -81,10 +81,21 @@ def register(subparsers) -> None:
     run.add_argument("--summary", help="write the run's figures as JSON here at exit (atomic)")
     run.set_defaults(func=run_command)
 
-    telemetry = subparsers.add_parser("telemetry", help="read telemetry written by echodrive run")
+    telemetry = subparsers.add_parser(
+        "telemetry",
+        help="read telemetry written by echodrive run",
+        description="Read the JSON-lines telemetry that echodrive run writes: one record per "
+        "control cycle, with its ranges, action, latency and link events.",
+    )
     telemetry.set_defaults(func=lambda _args: _print_help(telemetry))
     sub = telemetry.add_subparsers(dest="telemetry_command", metavar="SUBCOMMAND")
-    summarize = sub.add_parser("summarize", help="print a telemetry file's figures, --plot them")
+    summarize = sub.add_parser(
+        "summarize",
+        help="print a telemetry file's figures, --plot them",
+        description="Print each run's figures in a telemetry file (cycles, stop reason, "
+        "latency, watchdog trips, actions); --json prints them as JSON and --plot FILE "
+        "draws the ranges and actions over device time.",
+    )
     summarize.add_argument("file", help="telemetry .jsonl file")
     summarize.add_argument("--plot", help="draw ranges and actions over time to this PNG")
     summarize.add_argument("--run", type=int, help="only run N (1-based; -1 = last) of the file")

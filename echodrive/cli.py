@@ -260,7 +260,12 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def _add_bench(subparsers) -> None:
-    bench = subparsers.add_parser("bench", help="benchmarks that print JSON")
+    bench = subparsers.add_parser(
+        "bench",
+        help="benchmarks that print JSON",
+        description="Benchmarks that measure speed, size or learning and print one JSON "
+        "object (--json); figures are medians or ratios, measured on this machine.",
+    )
     bench_sub = _Commands(
         bench.add_subparsers(dest="bench", metavar="BENCH"), BENCH_NEEDS_EXTRA, True
     )

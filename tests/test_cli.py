@@ -199,6 +199,7 @@ def test_every_command_and_every_option_has_help():
     }
     for path, parser, listed in commands:
         assert (listed or "").strip(), f"{' '.join(path)}: no help in the listing"
+        assert (parser.description or "").strip(), f"{' '.join(path)}: no description"
         for action in parser._actions:
             if isinstance(action, argparse._HelpAction | argparse._SubParsersAction):
                 continue
