@@ -11,8 +11,9 @@
 - ``export_report.json``, or ``export_report.failed.json`` when parity failed.
 
 Both model files carry the same metadata object (:func:`make_metadata`): the
-format name and version, the sensor layout they were trained for and the
-run's provenance. This module states the format and reads it; the writers
+format name and version, the sensor layout they were trained for, the
+run's provenance and the policy's safety stop (:data:`SAFETY_STOP_KEY`, which
+the loaded policy applies). This module states the format and reads it; the writers
 live with the exporter (``echodrive.train.model_writers``). It is on the car's
 path: numpy and onnxruntime only, never torch, onnx, pygame, gymnasium or numba.
 """
@@ -30,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from echodrive.deploy.discretize import num_states, validate_edges
+from echodrive.deploy.safety_stop import SAFETY_STOP_OFF, check_safety_stop_m
 from echodrive.errors import ConfigError, ModelFormatError
 from echodrive.layout import NUM_SENSORS, Action, sensor_layout
 
@@ -79,6 +81,10 @@ PROVENANCE_KEYS: tuple[str, ...] = (
     "echodrive_version",
 )
 
+#: Metadata key of the policy's safety stop [m] (``echodrive.deploy.safety_stop``);
+#: the loaded policy applies it. A model file without it has the safety stop off.
+SAFETY_STOP_KEY = "safety_stop_m"
+
 ONNX_INPUT = "ranges"  # float32 [batch, 7], metres
 ONNX_OUTPUT = "q_values"  # float32 [batch, 4]
 Q_FIXED_MAX = 32767  # largest |q_fixed|; -32768 is never used so the range is symmetric
@@ -121,9 +127,15 @@ class QTable:
 
 
 def make_metadata(
-    *, algorithm: str, iterations: int, seed: int, scenario: str, scenario_hash: str
+    *,
+    algorithm: str,
+    iterations: int,
+    seed: int,
+    scenario: str,
+    scenario_hash: str,
+    safety_stop_m: float = SAFETY_STOP_OFF,
 ) -> dict[str, Any]:
-    """The metadata every exported model carries: format, layout and provenance."""
+    """The metadata every exported model carries: format, layout, provenance, safety stop [m]."""
     from echodrive import __version__
 
     return {
@@ -136,6 +148,7 @@ def make_metadata(
         "scenario": scenario,
         "scenario_hash": scenario_hash,
         "echodrive_version": __version__,
+        SAFETY_STOP_KEY: check_safety_stop_m(safety_stop_m),
     }
 
 
@@ -199,7 +212,18 @@ def check_metadata(metadata: Any, path: Path, expected: dict[str, Any] | None) -
             f"(this echodrive reads 1..{FORMAT_VERSION})"
         )
     check_layout(metadata, sensor_layout() if expected is None else expected, path)
+    safety_stop_of(metadata, path)
     return metadata
+
+
+def safety_stop_of(metadata: dict[str, Any], path: str | Path) -> float:
+    """The model's safety stop [m] (:data:`SAFETY_STOP_KEY`): 0 (off) when the key is absent."""
+    if SAFETY_STOP_KEY not in metadata:
+        return SAFETY_STOP_OFF
+    try:
+        return check_safety_stop_m(metadata[SAFETY_STOP_KEY])
+    except ConfigError as exc:
+        raise ModelFormatError(f"{path}: metadata field {SAFETY_STOP_KEY!r}: {exc}") from None
 
 
 # -- policy.onnx ----------------------------------------------------------------------

@@ -15,6 +15,11 @@ car's (``echodrive.layout.sensor_layout()`` by default) so a model trained for
 another sensor ring fails at load time, not on the road. This module must
 never import torch, pygame, gymnasium or numba: it runs on the Raspberry Pi.
 
+``act`` and ``act_batch`` apply the model's safety stop (its metadata's
+``safety_stop_m``, :mod:`echodrive.deploy.safety_stop`): STOP whenever a
+sensor within 60 degrees of the heading reads closer, 0 (or a file without
+the key) off. ``q_values`` stay the network's or table's own values.
+
 Inputs are clipped into the model's ``[range_min_m, range_max_m]``, the
 HC-SR04's domain the policy was trained on; NaN ranges raise ``ValueError``
 (a broken sensor driver must not silently read as "far" or "near").
@@ -40,7 +45,9 @@ from echodrive.deploy.model_format import (
     QTable,
     read_onnx,
     read_table,
+    safety_stop_of,
 )
+from echodrive.deploy.safety_stop import apply_safety_stop, too_close
 from echodrive.errors import ModelFormatError
 from echodrive.layout import NUM_SENSORS, Action
 
@@ -65,14 +72,24 @@ class Policy(abc.ABC):
         self.closed = False
         self.range_min_m = float(metadata["range_min_m"])  # [m]
         self.range_max_m = float(metadata["range_max_m"])  # [m]
+        self.safety_stop_m = safety_stop_of(metadata, path)  # [m]; 0: off
+        # The rule reads clipped ranges, and no clipped range is below range_min_m,
+        # so a stop at or under it never fires: act() may then test raw readings.
+        on = self.safety_stop_m > self.range_min_m
+        self._stop_m = self.safety_stop_m if on else 0.0  # [m]
 
     def act(self, ranges) -> Action:
-        """Greedy action for one ``(7,)`` reading [m]."""
+        """Greedy action for one ``(7,)`` reading [m], after the safety stop."""
         return _ACTIONS[self.act_batch(np.asarray(ranges).reshape(1, NUM_SENSORS))[0]]
 
-    @abc.abstractmethod
     def act_batch(self, ranges) -> np.ndarray:
-        """Greedy actions for ``(N, 7)`` readings [m] -> int64 ``(N,)``."""
+        """Greedy actions for ``(N, 7)`` readings [m] -> int64 ``(N,)``, after the safety stop."""
+        r = self._batch(ranges)
+        return apply_safety_stop(r, self._greedy_batch(r), self.safety_stop_m)
+
+    @abc.abstractmethod
+    def _greedy_batch(self, ranges: np.ndarray) -> np.ndarray:
+        """The model's own greedy actions int64 ``(N,)`` for checked ``(N, 7)`` readings [m]."""
 
     def q_values(self, ranges) -> np.ndarray:
         """Q-values float32 ``(4,)`` of one ``(7,)`` reading [m]."""
@@ -153,7 +170,10 @@ class OnnxPolicy(Policy):
         return self._q
 
     def act(self, ranges) -> Action:
-        return _ACTIONS[int(self._run_one(ranges).argmax())]
+        q = self._run_one(ranges)
+        if too_close(self._x, self._stop_m):
+            return Action.STOP
+        return _ACTIONS[int(q.argmax())]
 
     def q_values(self, ranges) -> np.ndarray:
         return self._run_one(ranges).copy()
@@ -163,7 +183,7 @@ class OnnxPolicy(Policy):
             raise RuntimeError(f"{self.path}: policy is closed")
         return self._session.run(self._names, {ONNX_INPUT: self._batch(ranges)})[0]
 
-    def act_batch(self, ranges) -> np.ndarray:
+    def _greedy_batch(self, ranges: np.ndarray) -> np.ndarray:
         return self.q_values_batch(ranges).argmax(axis=1).astype(np.int64)
 
     def close(self) -> None:
@@ -195,7 +215,9 @@ class TablePolicy(Policy):
 
     def state_of(self, ranges) -> int:
         """Table row of one ``(7,)`` reading [m]: same as ``discretize.state_index``."""
-        values = np.asarray(ranges, dtype=np.float32).tolist()
+        return self._state_of(np.asarray(ranges, dtype=np.float32).tolist())
+
+    def _state_of(self, values: list[float]) -> int:
         if len(values) != NUM_SENSORS:
             raise ValueError(f"expected {NUM_SENSORS} ranges, got {len(values)}")
         index = 0
@@ -208,12 +230,12 @@ class TablePolicy(Policy):
         return index
 
     def act(self, ranges) -> Action:
-        return self._greedy[self.state_of(ranges)]
+        values = np.asarray(ranges, dtype=np.float32).tolist()
+        greedy = self._greedy[self._state_of(values)]  # raises on NaN or a wrong length
+        return Action.STOP if too_close(values, self._stop_m) else greedy
 
-    def act_batch(self, ranges) -> np.ndarray:
-        return self.greedy_action[state_index(self._batch(ranges), self.bin_edges_m)].astype(
-            np.int64
-        )
+    def _greedy_batch(self, ranges: np.ndarray) -> np.ndarray:
+        return self.greedy_action[state_index(ranges, self.bin_edges_m)].astype(np.int64)
 
     def q_values_batch(self, ranges) -> np.ndarray:
         """Dequantised Q-values ``q_fixed * q_scale`` (within half a step of the float table)."""

@@ -13,7 +13,9 @@ is the number of edges ``<= range_mm[i]``, sensor 0 the least significant
 base-``B`` digit. The millimetre edges come from ``model_format.edges_to_mm``, so a
 reading of ``m`` mm picks the same action in C as ``float32(m / 1000)`` metres
 does in Python. The greedy table is the float table's argmax (lowest id on
-ties), so no fixed-point rounding enters the C path.
+ties), so no fixed-point rounding enters the C path. The policy's safety
+stop is ``ECHODRIVE_SAFETY_STOP_MM``, which the C consumer applies itself: the
+lookup functions return the table's own action.
 
 ``compile_lookup`` and ``run_lookup`` build a tiny driver around the header
 with the system C compiler; the exporter and the tests use them to compare the
@@ -30,7 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from echodrive.deploy.model_format import HEADER_FILE
+from echodrive.deploy.model_format import HEADER_FILE, edges_to_mm, safety_stop_of
+from echodrive.deploy.safety_stop import SAFETY_STOP_MAX_ANGLE_DEG, SAFETY_STOP_SENSORS
 from echodrive.layout import ACTION_NAMES, NUM_SENSORS, Action
 
 PREFIX = "ECHODRIVE_QTABLE"
@@ -63,6 +66,25 @@ def _rows(q: np.ndarray, per_line: int = 4) -> str:
     rows = ["{" + ", ".join(str(int(v)) for v in row) + "}" for row in q]
     lines = [", ".join(rows[i : i + per_line]) for i in range(0, len(rows), per_line)]
     return ",\n".join("    " + line for line in lines)
+
+
+def safety_stop_mm(metadata: dict) -> int:
+    """The metadata's safety stop as whole millimetres: ``range_mm < it`` exactly when
+    ``float32(range_mm / 1000) < safety_stop_m`` (the ``edges_to_mm`` rounding); 0: off."""
+    stop_m = safety_stop_of(metadata, HEADER_FILE)
+    return int(edges_to_mm(np.array([stop_m], dtype=np.float32))[0]) if stop_m > 0 else 0
+
+
+def _safety_stop_lines(metadata: dict) -> list[str]:
+    sensors = ", ".join(str(i) for i in SAFETY_STOP_SENSORS)
+    return [
+        f"/* Safety stop [mm], part of the policy: a consumer must send STOP ({int(Action.STOP)})",
+        f" * whenever range_mm[i] < ECHODRIVE_SAFETY_STOP_MM for any sensor i in {{{sensors}}}",
+        f" * (|angle| <= {SAFETY_STOP_MAX_ANGLE_DEG:g} deg), whatever echodrive_qtable_action()",
+        " * returns; the lookup below is the table alone. 0 means off. */",
+        f"#define ECHODRIVE_SAFETY_STOP_MM {safety_stop_mm(metadata)}",
+        "",
+    ]
 
 
 def render_c_header(
@@ -105,6 +127,7 @@ def render_c_header(
         f"#define {PREFIX}_NUM_STATES {states}u",
         f"#define {PREFIX}_NUM_ACTIONS {len(Action)}u",
         "",
+        *_safety_stop_lines(metadata),
         "/* Bin edges [mm], ascending. */",
         f"static const uint16_t echodrive_qtable_edges_mm[{PREFIX}_NUM_EDGES] = {{",
         _array(edges),

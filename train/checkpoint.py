@@ -198,11 +198,15 @@ def load_checkpoint(run_dir: str | Path, config: dict[str, Any]) -> Checkpoint:
 
 @dataclass(frozen=True)
 class TrainedModel:
-    """The greedy part of a checkpoint: a Q-table with its bin edges, or a Q-network."""
+    """The greedy part of a checkpoint: a Q-table with its bin edges, or a Q-network.
+
+    ``safety_stop_m`` is the run's safety stop (``deploy/safety_stop.py``), part of its policy.
+    """
 
     q_network: QNetwork | None = None
     q_table: np.ndarray | None = None  # (states, 4) float64
     bin_edges: np.ndarray | None = None  # float32 [m]
+    safety_stop_m: float = 0.0  # [m]; 0: off
 
 
 @dataclass(frozen=True)
@@ -219,6 +223,7 @@ class RunArtifacts:
     q_network: QNetwork | None
     q_table: np.ndarray | None
     bin_edges: np.ndarray | None
+    safety_stop_m: float = 0.0  # [m]; 0: off
 
     @property
     def learner(self) -> LearnerSpec:
@@ -227,7 +232,7 @@ class RunArtifacts:
 
     @property
     def model(self) -> TrainedModel:
-        return TrainedModel(self.q_network, self.q_table, self.bin_edges)
+        return TrainedModel(self.q_network, self.q_table, self.bin_edges, self.safety_stop_m)
 
 
 def load_run(run_dir: str | Path) -> RunArtifacts:
@@ -247,4 +252,5 @@ def load_run(run_dir: str | Path) -> RunArtifacts:
         q_network=model.q_network,
         q_table=model.q_table,
         bin_edges=model.bin_edges,
+        safety_stop_m=model.safety_stop_m,
     )

@@ -19,6 +19,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from echodrive.deploy.discretize import validate_edges
+from echodrive.deploy.safety_stop import DEFAULT_SAFETY_STOP_M, SAFETY_STOP_OFF, check_safety_stop_m
 from echodrive.errors import ConfigError
 from echodrive.layout import SENSOR_ANGLES_DEG
 
@@ -58,9 +59,7 @@ class EpsilonSchedule:
 
 
 #: Indices of the sensors within +-30 degrees of the heading (-30, 0, +30).
-FRONT_SENSORS: tuple[int, ...] = tuple(
-    i for i, a in enumerate(SENSOR_ANGLES_DEG) if abs(a) <= 30.0
-)
+FRONT_SENSORS: tuple[int, ...] = tuple(i for i, a in enumerate(SENSOR_ANGLES_DEG) if abs(a) <= 30.0)
 
 
 @dataclass(frozen=True)
@@ -146,8 +145,11 @@ class TabularHyperparameters:
     reward: RewardShaping = DRIVING_REWARD
     #: Initial Q of FORWARD, LEFT and RIGHT; STOP starts at 0 (see ``INITIAL_Q_MOVE``).
     initial_q_move: float = 0.0  # [reward units]
+    #: The safety stop's distance (``deploy/safety_stop.py``); 0 turns it off.
+    safety_stop_m: float = DEFAULT_SAFETY_STOP_M  # [m]
 
     def validate(self) -> None:
+        check_safety_stop_m(self.safety_stop_m)
         _check_unit("learning_rate", self.learning_rate)
         _check_unit("discount", self.discount)
         _check_positive("num_envs", self.num_envs)
@@ -207,8 +209,11 @@ class MlpHyperparameters:
     #: Factor on the last layer's initial weights: small, so the biases' prior
     #: decides the first actions rather than the random weights.
     output_init_gain: float = 1.0
+    #: The safety stop's distance (``deploy/safety_stop.py``); 0 turns it off.
+    safety_stop_m: float = DEFAULT_SAFETY_STOP_M  # [m]
 
     def validate(self) -> None:
+        check_safety_stop_m(self.safety_stop_m)
         if not 0.0 < self.learning_rate <= 10.0:
             raise ConfigError(f"learning_rate must be in (0, 10], got {self.learning_rate}")
         _check_unit("discount", self.discount)
@@ -237,15 +242,17 @@ class MlpHyperparameters:
 
 
 #: Preset name -> hyperparameters. The tabular learners use Algorithm 1's
-#: values under both presets; ``paper`` drops the reward shaping.
+#: values under both presets; ``paper`` drops the reward shaping and the safety stop.
 TABULAR_PRESETS: dict[str, TabularHyperparameters] = {
     "default": TabularHyperparameters(),
-    "paper": TabularHyperparameters(reward=PAPER_REWARD),
+    "paper": TabularHyperparameters(reward=PAPER_REWARD, safety_stop_m=SAFETY_STOP_OFF),
 }
 MLP_PRESETS: dict[str, MlpHyperparameters] = {
     "default": MlpHyperparameters(),
     # Table 2, literally, and the paper's reward
-    "paper": MlpHyperparameters(learning_rate=0.9, discount=0.1, reward=PAPER_REWARD),
+    "paper": MlpHyperparameters(
+        learning_rate=0.9, discount=0.1, reward=PAPER_REWARD, safety_stop_m=SAFETY_STOP_OFF
+    ),
 }
 
 
@@ -287,6 +294,8 @@ def hyperparameters_from_json(cls: type[H], data: Any, source: str, algo: str) -
             kwargs["epsilon"] = EpsilonSchedule(**kwargs["epsilon"])
         # A config.json written before reward shaping existed trained on the paper's reward.
         kwargs["reward"] = RewardShaping(**kwargs["reward"]) if "reward" in kwargs else PAPER_REWARD
+        # ... and one written before the safety stop existed trained without it.
+        kwargs.setdefault("safety_stop_m", SAFETY_STOP_OFF)
         if "bin_edges_m" in kwargs:
             kwargs["bin_edges_m"] = tuple(float(e) for e in kwargs["bin_edges_m"])
         hp = cls(**kwargs)

@@ -92,6 +92,7 @@ def run_metadata(art: RunArtifacts) -> dict[str, Any]:
         seed=art.seed,
         scenario=art.scenario,
         scenario_hash=art.scenario_hash,
+        safety_stop_m=art.safety_stop_m,
     )
 
 
@@ -104,7 +105,7 @@ def _scenario_matches(art: RunArtifacts) -> bool:
 def _stage_onnx(art: RunArtifacts, stage: Path, metadata: dict, states: ParityStates) -> dict:
     atomic_write_bytes(stage / ONNX_FILE, model_writers.onnx_model_bytes(art.q_network, metadata))
     with load_policy(stage / ONNX_FILE) as policy:
-        parity = onnx_parity(policy, art.q_network, states)
+        parity = onnx_parity(policy, art.q_network, states, safety_stop_m=art.safety_stop_m)
     return {
         "exporter": ONNX_EXPORTER,
         "opset": model_writers.OPSET,
@@ -138,7 +139,9 @@ def _stage_table(
                 raise RuntimeError(
                     f"generated {HEADER_FILE} does not compile: {exc.stderr.decode()[:2000]}"
                 ) from exc
-        parity = table_parity(art.q_table, art.bin_edges, policy, states, exe, reason)
+        parity = table_parity(
+            art.q_table, art.bin_edges, policy, states, exe, reason, safety_stop_m=art.safety_stop_m
+        )
     return {"q_scale": table.q_scale, "c_compiler": compiler, **parity}
 
 

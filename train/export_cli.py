@@ -108,6 +108,11 @@ def cmd_export(args: argparse.Namespace) -> int:
             f"{p['dequantized_argmax_differs_rows']} of {p['table_rows']:,} rows "
             f"({p['rows_all_tied']:,} rows all tied -> lowest action id)"
         )
+    stop = p["loaded_safety_stop_m"]
+    print(
+        f"safety stop: {f'STOP below {stop:g} m ahead' if stop > 0 else 'off'} in the model "
+        f"(trained with {p['safety_stop_m']:g} m)"
+    )
     print(f"report: {args.out / REPORT_FILE} (passed: {report['passed']})")
     return 0
 

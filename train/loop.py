@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from echodrive.atomic import write_json_atomic
+from echodrive.deploy.safety_stop import apply_safety_stop
 from echodrive.train.checkpoint import (
     CONFIG_FILE,
     METRICS_FILE,
@@ -188,7 +189,12 @@ def _restore(run_dir: Path, config: dict, learner: Learner, rng: np.random.Gener
 
 
 class _Stepper:
-    """Steps the vector env under the epsilon-greedy behaviour policy and feeds the learner."""
+    """Steps the vector env under the behaviour policy and feeds the learner.
+
+    The behaviour policy is epsilon-greedy followed by the safety stop
+    (``hp.safety_stop_m``), so the actions stored and learned from, ``a`` and
+    SARSA's ``a'``, are the ones the car would take.
+    """
 
     def __init__(
         self, env, learner: Learner, hp: Any, rng: np.random.Generator, run: _Run, reset_seed: int
@@ -197,8 +203,13 @@ class _Stepper:
         obs, _ = env.reset(seed=reset_seed)
         self.feats = learner.features(obs)
         self.epsilon = hp.epsilon.value(run.readings.episodes)
-        self.actions = epsilon_greedy(learner.greedy(self.feats), self.epsilon, rng)
+        self.actions = self.behave(self.feats, obs)
         self.ep_return = np.zeros(hp.num_envs, dtype=np.float64)
+
+    def behave(self, feats: np.ndarray, ranges_m: np.ndarray) -> np.ndarray:
+        """Epsilon-greedy actions in ``feats``, then the safety stop on the readings they came from."""
+        actions = epsilon_greedy(self.learner.greedy(feats), self.epsilon, self.rng)
+        return apply_safety_stop(ranges_m, actions, self.hp.safety_stop_m)
 
     def step(self, budget: int) -> int:
         """One vector step and one learner update; returns the episodes counted."""
@@ -214,11 +225,12 @@ class _Stepper:
         reward = self.hp.reward.shaped(reward, info["progress_m"], arrived)
         self.ep_return += reward
         next_feats = learner.features(obs)
-        boot_feats = next_feats
+        boot_feats, boot_obs = next_feats, obs
         if done.any():  # bootstrap from the state the action led to, not the reset one
-            boot_feats = next_feats.copy()
-            boot_feats[done] = learner.features(info["final_obs"][done])
-        next_actions = epsilon_greedy(learner.greedy(boot_feats), self.epsilon, self.rng)
+            boot_feats, boot_obs = next_feats.copy(), obs.copy()
+            boot_obs[done] = info["final_obs"][done]
+            boot_feats[done] = learner.features(boot_obs[done])
+        next_actions = self.behave(boot_feats, boot_obs)
         loss = learner.update(
             Transition(self.feats, self.actions, reward, boot_feats, next_actions, terminated)
         )
@@ -233,8 +245,7 @@ class _Stepper:
             self.epsilon = self.hp.epsilon.value(run.readings.episodes)
             learner.schedule(run.readings.episodes, budget)
             # Fresh episodes start with an action chosen in their own first state.
-            fresh = learner.greedy(next_feats[rows])
-            next_actions[rows] = epsilon_greedy(fresh, self.epsilon, self.rng)
+            next_actions[rows] = self.behave(next_feats[rows], obs[rows])
         self.feats, self.actions = next_feats, next_actions
         return counted
 

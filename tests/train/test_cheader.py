@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from echodrive.deploy.discretize import DEFAULT_BIN_EDGES_M, num_states, state_index
-from echodrive.deploy.model_format import HEADER_FILE, NPZ_FILE, make_metadata
+from echodrive.deploy.model_format import HEADER_FILE, NPZ_FILE, SAFETY_STOP_KEY, make_metadata
 from echodrive.deploy.policy import load_policy
+from echodrive.deploy.safety_stop import apply_safety_stop
 from echodrive.firmware_bridge.fields import metres_to_mm
 from echodrive.layout import NUM_SENSORS, RANGE_MAX_M, RANGE_MIN_M, Action
 from echodrive.train import cheader
@@ -62,3 +63,19 @@ def test_header_states_its_sizes_and_provenance(q_table):
     )
     assert f"#define ECHODRIVE_QTABLE_NUM_STATES {num_states(EDGES)}u" in text
     assert "algorithm=sarsa" in text and "echodrive_qtable_q[" not in text
+
+
+@pytest.mark.parametrize("stop_m", [0.0, 0.25, 0.3, 0.123])
+def test_header_states_the_safety_stop_in_exact_millimetres(q_table, stop_m):
+    metadata = {**METADATA, SAFETY_STOP_KEY: stop_m}
+    table = make_qtable(q_table, EDGES, metadata)
+    text = cheader.render_c_header(
+        bin_edges_mm=table.bin_edges_mm, greedy_action=table.greedy_action, metadata=metadata
+    )
+    stop_mm = cheader.safety_stop_mm(metadata)
+    assert f"#define ECHODRIVE_SAFETY_STOP_MM {stop_mm}\n" in text
+    assert "must send STOP (1)" in text and "{1, 2, 3, 4, 5}" in text
+    # range_mm < ECHODRIVE_SAFETY_STOP_MM exactly where Python's rule stops on those millimetres
+    mm = np.repeat(np.arange(0, 1001)[:, None], NUM_SENSORS, axis=1)
+    stops = apply_safety_stop(cheader.mm_to_metres(mm), np.zeros(len(mm), np.int64), stop_m)
+    assert np.array_equal(stops == Action.STOP, mm[:, 3] < stop_mm)

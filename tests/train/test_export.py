@@ -28,8 +28,10 @@ from echodrive.deploy.model_format import (
     NPZ_KEYS,
     ONNX_FILE,
     REPORT_FILE,
+    SAFETY_STOP_KEY,
 )
 from echodrive.deploy.policy import load_policy
+from echodrive.deploy.safety_stop import DEFAULT_SAFETY_STOP_M, apply_safety_stop
 from echodrive.errors import ConfigError, ModelFormatError
 from echodrive.layout import SENSOR_ANGLES_DEG
 from echodrive.testing.cli import run_cli
@@ -92,7 +94,9 @@ def test_onnx_file_is_valid_and_carries_metadata(exported):
     assert props["algorithm"] == "mlp-sarsa" and props["iterations"] == 20 and props["seed"] == 0
     assert props["scenario"] == "urban" and len(props["scenario_hash"]) == 64
     assert "echodrive_version" in props
+    assert props[SAFETY_STOP_KEY] == DEFAULT_SAFETY_STOP_M  # the run's default hyperparameter
     assert ONNX_FILE in stdout and "max |dQ|" in stdout
+    assert "safety stop: STOP below 0.25 m ahead in the model (trained with 0.25 m)" in stdout
 
 
 def test_onnx_round_trip_acts_like_torch(exported, runs):
@@ -106,7 +110,11 @@ def test_onnx_round_trip_acts_like_torch(exported, runs):
         np.testing.assert_allclose(policy.q_values_batch(states), q_t, rtol=0, atol=1e-3)
         top2 = np.sort(q_t, axis=1)[:, -2:]
         clear = top2[:, 1] - top2[:, 0] > 1e-3
-        assert np.array_equal(policy.act_batch(states)[clear], q_t.argmax(axis=1)[clear])
+        want = apply_safety_stop(states, q_t.argmax(axis=1), DEFAULT_SAFETY_STOP_M)
+        assert np.array_equal(policy.act_batch(states)[clear], want[clear])
+        stopped = want != q_t.argmax(axis=1)
+        assert stopped.any()  # the rollout states include close calls the stop overrides
+        assert all(policy.act(states[i]) == want[i] for i in np.flatnonzero(stopped & clear))
 
 
 def test_onnx_report_has_passing_parity(exported):
@@ -117,6 +125,8 @@ def test_onnx_report_has_passing_parity(exported):
     assert p["rollout"]["states"] == p["uniform"]["states"] == PARITY // 2
     assert p["max_abs_dq"] <= p["max_abs_dq_limit"]
     assert p["greedy_mismatches_not_near_tie"] == 0 and p["single_sample_mismatches"] == 0
+    assert p["action_mismatches_not_near_tie"] == 0 and p["safety_stop_matches"]
+    assert p["safety_stop_m"] == p["loaded_safety_stop_m"] == DEFAULT_SAFETY_STOP_M
     assert p["exporter"] == "torch.onnx.export(dynamo=True)"
     assert report["files"][ONNX_FILE]["bytes"] == (dest / ONNX_FILE).stat().st_size
 
@@ -126,11 +136,12 @@ def test_onnx_parity_fails_when_a_weight_is_perturbed(exported, runs):
     net = load_run(runs["mlp-sarsa"]).q_network
     states = parity.parity_states("urban", 2000, seed=3)
     with load_policy(dest / ONNX_FILE) as policy:
-        assert parity.onnx_parity(policy, net, states)["passed"]
+        assert parity.onnx_parity(policy, net, states, safety_stop_m=0.25)["passed"]
+        assert not parity.onnx_parity(policy, net, states, safety_stop_m=0.0)["passed"]
         bad = copy.deepcopy(net)
         with torch.no_grad():
             bad.out.weight[0, 0] += 1e-3
-        report = parity.onnx_parity(policy, bad, states)
+        report = parity.onnx_parity(policy, bad, states, safety_stop_m=0.25)
     assert not report["passed"]
     assert report["max_abs_dq"] > report["max_abs_dq_limit"]
 
@@ -143,13 +154,19 @@ def test_table_export_round_trip(exported, runs):
         assert data["bin_edges_m"].dtype == np.float32 and data["q_fixed"].dtype == np.int16
         assert data["greedy_action"].dtype == np.uint8
         assert np.array_equal(data["greedy_action"], art.q_table.argmax(axis=1))
-        assert json.loads(str(data["metadata"]))["algorithm"] == "q-learning"
+        metadata = json.loads(str(data["metadata"]))
+        assert metadata["algorithm"] == "q-learning"
+        assert metadata[SAFETY_STOP_KEY] == DEFAULT_SAFETY_STOP_M
     states = parity.parity_states("urban", 4000, seed=5).all
     with load_policy(dest / NPZ_FILE) as policy:
-        want = art.q_table[state_index(states, art.bin_edges)].argmax(axis=1)
+        greedy = art.q_table[state_index(states, art.bin_edges)].argmax(axis=1)
+        want = apply_safety_stop(states, greedy, DEFAULT_SAFETY_STOP_M)
+        assert (want != greedy).any()
         assert np.array_equal(policy.act_batch(states), want)
+        assert all(policy.act(states[i]) == want[i] for i in range(500))
     header = (dest / HEADER_FILE).read_text()
     assert "#define ECHODRIVE_QTABLE_NUM_STATES 16384u" in header
+    assert "#define ECHODRIVE_SAFETY_STOP_MM 250\n" in header
     assert "static inline uint8_t echodrive_qtable_action(const uint16_t range_mm[7])" in header
     assert HEADER_FILE in stdout and "C lookup mismatches" in stdout
 
@@ -184,9 +201,14 @@ def test_table_parity_fails_when_npz_or_header_is_perturbed(runs, tmp_path):
         )
         exe = cheader.compile_lookup(header, tmp_path, compiler)
     with load_policy(tmp_path / "bad.npz") as policy:
-        report = parity.table_parity(art.q_table, art.bin_edges, policy, states, exe, "no compiler")
+        report = parity.table_parity(
+            art.q_table, art.bin_edges, policy, states, exe, "no compiler", safety_stop_m=0.25
+        )
     assert not report["passed"]
-    assert report["npz_mismatches"] == states.all.shape[0]
+    # Wherever the safety stop fires both sides say STOP; everywhere else the npz is wrong.
+    s = states.all
+    stops = apply_safety_stop(s, np.zeros(len(s), np.int64), 0.25) == 1
+    assert report["npz_mismatches"] == int((~stops).sum()) > 0
     if exe is not None:
         assert report["c_mismatches"] == report["c_states"]
 
@@ -307,3 +329,21 @@ def test_unwritable_out_exits_2_naming_the_path(runs, tmp_path, kind):
     assert "\n" not in message and "Traceback" not in message
     assert message.startswith(f"echodrive: error: --out {out}: ") and reason in message
     assert notes.read_text() == "keep me"
+
+
+def test_run_whose_config_predates_the_safety_stop_exports_it_off(runs, tmp_path):
+    run = tmp_path / "old-run"
+    shutil.copytree(runs["q-learning"], run)
+    config = json.loads((run / "config.json").read_text())
+    del config["hyperparameters"]["safety_stop_m"]
+    (run / "config.json").write_text(json.dumps(config))
+    assert load_run(run).safety_stop_m == 0.0
+    report = export.export_run(run, tmp_path / "out", parity_count=2000)
+    assert report["passed"] and report["metadata"][SAFETY_STOP_KEY] == 0.0
+    art = load_run(run)
+    states = parity.parity_states("urban", 2000, seed=5).all
+    with load_policy(tmp_path / "out" / NPZ_FILE) as policy:
+        greedy = art.q_table[state_index(states, art.bin_edges)].argmax(axis=1)
+        assert policy.safety_stop_m == 0.0
+        assert np.array_equal(policy.act_batch(states), greedy)
+    assert "#define ECHODRIVE_SAFETY_STOP_MM 0\n" in (tmp_path / "out" / HEADER_FILE).read_text()

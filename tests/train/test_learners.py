@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
 from echodrive.deploy.discretize import DEFAULT_BIN_EDGES_M, num_states, state_index
+from echodrive.deploy.safety_stop import DEFAULT_SAFETY_STOP_M, apply_safety_stop
 from echodrive.errors import ConfigError
 from echodrive.layout import NO_ECHO_M, RANGE_MIN_M, Action
 from echodrive.train.config import (
@@ -312,3 +315,81 @@ def test_a_config_without_reward_reads_back_with_the_papers_reward():
         data = hyperparameters_to_json(spec.default_hyperparameters())
         del data["reward"]
         assert spec.hyperparameters_from_json(data, "config.json").reward == PAPER_REWARD
+
+
+def test_a_config_without_safety_stop_reads_back_with_it_off():
+    for algo in ALGOS:
+        spec = learner_spec(algo)
+        data = hyperparameters_to_json(spec.default_hyperparameters())
+        assert data["safety_stop_m"] == DEFAULT_SAFETY_STOP_M
+        del data["safety_stop_m"]
+        assert spec.hyperparameters_from_json(data, "config.json").safety_stop_m == 0.0
+
+
+def test_safety_stop_defaults_on_is_off_in_the_paper_preset_and_is_validated():
+    for algo in ALGOS:
+        spec = learner_spec(algo)
+        assert spec.default_hyperparameters("default").safety_stop_m == 0.25
+        assert spec.default_hyperparameters("paper").safety_stop_m == 0.0
+        for bad in (-0.01, 4.0):
+            hp = dataclasses.replace(spec.default_hyperparameters(), safety_stop_m=bad)
+            with pytest.raises(ConfigError, match="safety_stop_m"):
+                hp.validate()
+
+
+def test_training_transitions_obey_the_safety_stop():
+    """Random behaviour in urban: every stored a and a' is STOP where something is close ahead."""
+    from echodrive.sim import UrbanVectorEnv
+    from echodrive.train.loop import _Run, _Stepper, forward_step_m
+    from echodrive.train.metrics import Readings
+
+    hp = dataclasses.replace(
+        MlpHyperparameters(),
+        num_envs=16,
+        epsilon=EpsilonSchedule(start=1.0, end=1.0, decay_episodes=0),
+        learning_starts=10**9,  # no gradient steps: only what the loop stores matters here
+    )
+    rng = np.random.default_rng(0)
+    learner = learner_spec("mlp-sarsa").make(hp, rng, 0)
+    seen: list[Transition] = []
+    real_update = learner.update
+
+    def record(t: Transition) -> float | None:
+        seen.append(Transition(*(np.array(v, copy=True) for v in vars(t).values())))
+        return real_update(t)
+
+    learner.update = record
+    env = UrbanVectorEnv(hp.num_envs, "urban", max_steps=40, autoreset_mode="same_step")
+    try:
+        stepper = _Stepper(env, learner, hp, rng, _Run(Readings(forward_step_m("urban")), 0, 0), 7)
+        for _ in range(300):
+            stepper.step(budget=10**9)
+    finally:
+        env.close()
+    feats = np.concatenate([t.features for t in seen])  # MLP-SARSA's features are the ranges
+    actions = np.concatenate([t.actions for t in seen])
+    next_feats = np.concatenate([t.next_features for t in seen])
+    next_actions = np.concatenate([t.next_actions for t in seen])
+    near = apply_safety_stop(feats, np.zeros_like(actions), 0.25) == Action.STOP
+    assert near.sum() > 50 and (actions[~near] != Action.STOP).any()  # the rule was exercised
+    assert np.all(actions[near] == Action.STOP)
+    assert np.array_equal(apply_safety_stop(next_feats, next_actions, 0.25), next_actions)
+
+
+def test_greedy_policies_apply_the_runs_safety_stop():
+    from echodrive.train.checkpoint import TrainedModel
+
+    rng = np.random.default_rng(5)
+    ranges = rng.uniform(RANGE_MIN_M, 1.0, (2000, 7)).astype(np.float32)
+    edges = np.asarray(DEFAULT_BIN_EDGES_M, dtype=np.float32)
+    q = np.zeros((num_states(edges), len(Action)))
+    q[:, Action.LEFT] = 1.0  # always LEFT, unless the safety stop says STOP
+    net = MlpSarsaLearner(MlpHyperparameters(hidden=8), rng, 0).net
+    for model, cls in (
+        (dict(q_table=q, bin_edges=edges), TabularLearner),
+        (dict(q_network=net), MlpSarsaLearner),
+    ):
+        raw = cls.greedy_policy(TrainedModel(**model))(ranges)
+        act = cls.greedy_policy(TrainedModel(**model, safety_stop_m=0.25))(ranges)
+        assert np.array_equal(act, apply_safety_stop(ranges, raw, 0.25))
+        assert (act != raw).any()

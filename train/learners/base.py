@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from echodrive.layout import Action
+from echodrive.train.learners import learner_spec
 
 if TYPE_CHECKING:
     from echodrive.train.checkpoint import Checkpoint, TrainedModel
@@ -81,8 +82,17 @@ class Learner(Protocol):
 
     @classmethod
     def greedy_policy(cls, model: TrainedModel) -> Callable[[np.ndarray], np.ndarray]:
-        """Ranges ``(N, 7)`` [m] -> greedy actions ``(N,)``, as the car would act."""
+        """Ranges ``(N, 7)`` [m] -> greedy actions ``(N,)`` after the model's safety stop, as
+        the car would act."""
         ...
+
+
+def run_safety_stop_m(config: dict[str, Any]) -> float:
+    """The safety stop [m] a run was trained with: its hyperparameter, 0 if its config predates it."""
+    hp = learner_spec(config["algo"]).hyperparameters_from_json(
+        config["hyperparameters"], "config.json"
+    )
+    return hp.safety_stop_m
 
 
 def epsilon_greedy(

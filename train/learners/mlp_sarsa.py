@@ -29,11 +29,12 @@ import torch
 import torch.nn.functional as F
 
 from echodrive.atomic import atomic_write_bytes
+from echodrive.deploy.safety_stop import apply_safety_stop
 from echodrive.errors import ModelFormatError
 from echodrive.layout import NUM_SENSORS, Action
 from echodrive.train.config import MlpHyperparameters
 from echodrive.train.learners import LearnerSpec, learner_spec
-from echodrive.train.learners.base import Transition
+from echodrive.train.learners.base import Transition, run_safety_stop_m
 from echodrive.train.learners.networks import QNetwork
 
 if TYPE_CHECKING:
@@ -316,15 +317,19 @@ class MlpSarsaLearner:
         """The online network, in eval mode on the CPU."""
         from echodrive.train.checkpoint import TrainedModel
 
-        return TrainedModel(q_network=build_q_network(ckpt.path, ckpt.payload))
+        return TrainedModel(
+            q_network=build_q_network(ckpt.path, ckpt.payload),
+            safety_stop_m=run_safety_stop_m(config),
+        )
 
     @classmethod
     def greedy_policy(cls, model: TrainedModel) -> Callable[[np.ndarray], np.ndarray]:
-        """The network's argmax (ties to the lowest action id)."""
-        net = model.q_network
+        """The network's argmax (ties to the lowest action id), then the safety stop."""
+        net, stop_m = model.q_network, model.safety_stop_m
 
         def act(obs: np.ndarray) -> np.ndarray:
             with torch.inference_mode():
-                return net(torch.from_numpy(np.asarray(obs, np.float32))).argmax(1).numpy()
+                greedy = net(torch.from_numpy(np.asarray(obs, np.float32))).argmax(1).numpy()
+            return apply_safety_stop(obs, greedy, stop_m)
 
         return act

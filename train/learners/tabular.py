@@ -31,11 +31,12 @@ import numpy as np
 
 from echodrive.atomic import atomic_write_bytes
 from echodrive.deploy.discretize import num_states, state_index, validate_edges
+from echodrive.deploy.safety_stop import apply_safety_stop
 from echodrive.errors import ConfigError, ModelFormatError
 from echodrive.layout import Action
 from echodrive.train.config import TabularHyperparameters
 from echodrive.train.learners import LearnerSpec, learner_spec
-from echodrive.train.learners.base import Transition
+from echodrive.train.learners.base import Transition, run_safety_stop_m
 
 if TYPE_CHECKING:
     from echodrive.train.checkpoint import Checkpoint, TrainedModel
@@ -172,14 +173,17 @@ class TabularLearner:
         if not np.array_equal(bin_edges, np.asarray(config["bin_edges"], dtype=np.float32)):
             raise ModelFormatError(f"{ckpt.path}: bin_edges differ from config.json")
         q_table = check_q_table(ckpt.path, ckpt.payload["q_table"], bin_edges)
-        return TrainedModel(q_table=q_table, bin_edges=bin_edges)
+        return TrainedModel(
+            q_table=q_table, bin_edges=bin_edges, safety_stop_m=run_safety_stop_m(config)
+        )
 
     @classmethod
     def greedy_policy(cls, model: TrainedModel) -> Callable[[np.ndarray], np.ndarray]:
-        """Look up each reading's state; ties go to the lowest action id, as on the car."""
-        table, edges = model.q_table, model.bin_edges
+        """Look up each reading's state (ties to the lowest action id), then the safety stop,
+        as on the car."""
+        table, edges, stop_m = model.q_table, model.bin_edges, model.safety_stop_m
 
         def act(obs: np.ndarray) -> np.ndarray:
-            return table[state_index(obs, edges)].argmax(axis=1)
+            return apply_safety_stop(obs, table[state_index(obs, edges)].argmax(axis=1), stop_m)
 
         return act
