@@ -26,7 +26,7 @@ from echodrive.firmware_bridge.device.process import (
 )
 from echodrive.hil.run import HilSpec, run_hil
 
-SEED = 10_002  # its first episode ends in a crash within the run, so both kinds of end are seen
+SEED = 10_019  # its first episode ends on a border within the run, so both kinds of end are seen
 STEPS = 300
 WATCHDOG_S = 0.250  # [s] the firmware's motor watchdog (docs/protocol.md)
 LOOP_TICK_S = 0.001  # [s] the firmware's main loop looks at least once per 1 ms tick
