@@ -41,11 +41,11 @@ from echodrive.firmware_bridge.device.fil import (
 )
 from echodrive.firmware_bridge.device.fil_build import FilBuild, build
 from echodrive.firmware_bridge.device.plant import sweep_from_obs
+from echodrive.firmware_bridge.device.report import episodes_block
 from echodrive.firmware_bridge.device.world import DeviceWorld
 from echodrive.firmware_bridge.fields import NO_ECHO_BIT
 from echodrive.firmware_bridge.messages import MsgType, WatchdogState
 from echodrive.layout import Action
-from echodrive.sim.outcomes import count_outcomes, f1_score
 
 __all__ = ["FirmwareDevice", "world_ranges"]
 
@@ -245,7 +245,6 @@ class FirmwareDevice:
     def summary(self) -> dict:
         """The run as JSON, with the keys of the emulator's summary that ``echodrive hil`` reads."""
         episodes = self.world.episodes
-        tp, fp, fn = count_outcomes(e.outcome for e in episodes)
         c = self.counts
         rejected = sum(c.rejected.values())
         status = dict(zip(("watchdog", "fault_flags", "crc_errors", "framing_errors",
@@ -258,11 +257,7 @@ class FirmwareDevice:
             "seed": self.config.seed,
             "scenario": self.config.scenario,
             "faults": "",
-            "episodes": [e.to_dict() for e in episodes],
-            "tp": tp,
-            "fp": fp,
-            "fn": fn,
-            "f1": f1_score(tp, fp, fn),
+            **episodes_block(episodes),
             "frames": {
                 "sensor_frames_sent": c.sensor_frames_sent,
                 "sensor_frames_unheard": c.sensor_frames_unheard,

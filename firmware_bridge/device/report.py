@@ -58,9 +58,20 @@ class FrameCounts:
     served_past_budget: bool = False  # the host stayed after the step budget (see emulator.run)
 
 
+def episodes_block(episodes: list[EpisodeRecord]) -> dict:
+    """The summary's episode list and its TP/FP/FN and F1, as training scores them."""
+    tp, fp, fn = count_outcomes(e.outcome for e in episodes)
+    return {
+        "episodes": [e.to_dict() for e in episodes],
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
+        "f1": f1_score(tp, fp, fn),
+    }
+
+
 def summary_of(emu: DeviceEmulator, episodes: list[EpisodeRecord], elapsed_s: float) -> dict:
     """Everything the run did, JSON-ready (the ``--summary`` file of ``echodrive emulate``)."""
-    tp, fp, fn = count_outcomes(e.outcome for e in episodes)
     cfg, t = emu.config, emu.transport
     return {
         "announcement": emu.announcement,
@@ -69,11 +80,7 @@ def summary_of(emu: DeviceEmulator, episodes: list[EpisodeRecord], elapsed_s: fl
         "seed": cfg.seed,
         "scenario": cfg.scenario,
         "faults": cfg.faults.to_string(),
-        "episodes": [e.to_dict() for e in episodes],
-        "tp": tp,
-        "fp": fp,
-        "fn": fn,
-        "f1": f1_score(tp, fp, fn),
+        **episodes_block(episodes),
         "frames": {
             **dataclasses.asdict(emu.counts),
             "messages_sent": t.messages_sent,
