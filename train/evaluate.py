@@ -212,7 +212,7 @@ def free_drive_summary(policy: GreedyPolicy, seeds: list[int], scenario: str) ->
         "collisions": collisions,
         "progress_km": progress_km,
         "odometer_km": odometer_km,
-        #: None when the drives made no forward progress at all (a parked car).
+        # None when the drives made no forward progress at all (a parked car).
         "collisions_per_progress_km": collisions / progress_km if progress_km > 0 else None,
         "collisions_per_odometer_km": collisions / odometer_km if odometer_km > 0 else None,
         "cap_progress_km": FREE_DRIVE_CAP_M / 1000.0,
