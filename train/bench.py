@@ -13,11 +13,13 @@ with ``--json`` so stdout stays one JSON object.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +34,12 @@ BASELINE_ENVS = 128
 BENCH_BASELINES: tuple[str, ...] = ("stop", "random", "rule")
 #: The world with a real HC-SR04's imperfections, where the learners are evaluated too.
 SENSOR_SCENARIO = "urban-hcsr04"
+#: Worker processes that score the baselines and evaluate each policy as soon as
+#: its training ends, beside the trainings still running.
+EVAL_WORKERS = 2
+#: ``os.nice`` increment of those workers: the trainings, whose last one decides
+#: the wall time, keep the CPU when both are busy.
+EVAL_NICE = 10
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -76,8 +84,15 @@ def run_name(algo: str, seed: int, seeds: list[int]) -> str:
     return algo if len(seeds) == 1 else f"{algo}-seed{seed}"
 
 
-def _train_all(args: argparse.Namespace, jobs: list[tuple[str, int, Path]]) -> dict[Path, dict]:
-    """Run ``echodrive train`` per (algo, seed, folder), ``--jobs`` at a time; summaries by folder."""
+def _train_all(
+    args: argparse.Namespace,
+    jobs: list[tuple[str, int, Path]],
+    on_trained: Callable[[Path], None] = lambda folder: None,
+) -> dict[Path, dict]:
+    """Run ``echodrive train`` per (algo, seed, folder), ``--jobs`` at a time; summaries by folder.
+
+    ``on_trained(folder)`` is called as each training ends.
+    """
     # The network learner (the slowest) first, so it is never left running alone at the end.
     pending = sorted(jobs, key=lambda j: learner_spec(j[0]).tabular)
     running: dict[Path, tuple[subprocess.Popen, float]] = {}
@@ -106,6 +121,7 @@ def _train_all(args: argparse.Namespace, jobs: list[tuple[str, int, Path]]) -> d
                     **json.loads(out),
                     "process_wall_s": time.monotonic() - started,
                 }
+                on_trained(folder)
             time.sleep(0.2)
     finally:
         for proc, _ in running.values():
@@ -168,13 +184,21 @@ def _entry(summary: dict[str, Any], evaluation: dict[str, Any], eval_s: float) -
 
 
 def _evaluate(
-    policy, seeds: list[int], free_drive: bool, scenario: str = DEFAULT_SCENARIO
+    target: str, baseline: bool, seeds: list[int], free_drive: bool, scenario: str
 ) -> tuple[dict[str, Any], float]:
-    from echodrive.train.evaluate import evaluate_policy
+    """Evaluate the run folder ``target`` (or the baseline named so) in a worker process."""
+    from echodrive.train.evaluate import evaluate_policy, policy_from_baseline, policy_from_run
 
     t0 = time.monotonic()
+    policy = policy_from_baseline(target) if baseline else policy_from_run(target)
     ev = evaluate_policy(policy, seeds, scenario, free_drive=free_drive)
     return ev, time.monotonic() - t0
+
+
+def _lower_priority() -> None:
+    """Worker initialiser: run at ``EVAL_NICE`` (best effort; some sandboxes refuse it)."""
+    with contextlib.suppress(OSError):
+        os.nice(EVAL_NICE)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -186,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
     from echodrive.errors import ConfigError
     from echodrive.sim import get_scenario, scenario_hash
     from echodrive.train.bench_report import closing_note, spread, tables, targets
-    from echodrive.train.evaluate import parse_seeds, policy_from_baseline, policy_from_run
+    from echodrive.train.evaluate import parse_seeds
     from echodrive.train.loop import WINDOW_NOTE
     from echodrive.train.plots import write_plots
 
@@ -206,34 +230,43 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"{', '.join(taken)}: already exist; choose a new --out")
     args.out.mkdir(parents=True, exist_ok=True)
 
-    # The baselines run in one worker beside the training jobs.
+    free = not args.no_free_drive
+    sensor = None if args.sensor_scenario == "none" else args.sensor_scenario
+    scenarios = [DEFAULT_SCENARIO] + ([sensor] if sensor is not None else [])
     ctx = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=ctx) as pool:
-        futures = {
+    with concurrent.futures.ProcessPoolExecutor(
+        EVAL_WORKERS, mp_context=ctx, initializer=_lower_priority
+    ) as pool:
+        scored = {
             name: pool.submit(
                 score_baseline, name, args.iterations, train_seeds[0], DEFAULT_SCENARIO
             )
             for name in BENCH_BASELINES
         }
-        summaries = _train_all(args, jobs)
-        baseline_summaries = {name: f.result() for name, f in futures.items()}
+        base_evals = {
+            name: pool.submit(_evaluate, name, True, seeds, free, DEFAULT_SCENARIO)
+            for name in BENCH_BASELINES
+        }
+        evals: dict[tuple[Path, str], concurrent.futures.Future] = {}
 
-    free = not args.no_free_drive
-    sensor = None if args.sensor_scenario == "none" else args.sensor_scenario
-    per_seed: dict[str, list[dict[str, Any]]] = {a: [] for a in algos}
-    for algo, _seed, folder in jobs:
-        policy = policy_from_run(folder)
-        ev, eval_s = _evaluate(policy, seeds, free)
-        entry = _entry(summaries[folder], ev, eval_s)
-        if sensor is not None:
-            entry["eval_sensor"], sensor_s = _evaluate(policy, seeds, free, sensor)
-            entry["eval_wall_s"] += sensor_s
-            entry["wall_s"] += sensor_s
-        per_seed[algo].append(entry)
-    baselines = {}
-    for name in BENCH_BASELINES:
-        ev, eval_s = _evaluate(policy_from_baseline(name), seeds, free)
-        baselines[name] = _entry(baseline_summaries[name], ev, eval_s)
+        def on_trained(folder: Path) -> None:
+            for scen in scenarios:
+                evals[folder, scen] = pool.submit(_evaluate, str(folder), False, seeds, free, scen)
+
+        summaries = _train_all(args, jobs, on_trained)
+        per_seed: dict[str, list[dict[str, Any]]] = {a: [] for a in algos}
+        for algo, _seed, folder in jobs:
+            ev, eval_s = evals[folder, DEFAULT_SCENARIO].result()
+            entry = _entry(summaries[folder], ev, eval_s)
+            if sensor is not None:
+                entry["eval_sensor"], sensor_s = evals[folder, sensor].result()
+                entry["eval_wall_s"] += sensor_s
+                entry["wall_s"] += sensor_s
+            per_seed[algo].append(entry)
+        baselines = {}
+        for name in BENCH_BASELINES:
+            ev, eval_s = base_evals[name].result()
+            baselines[name] = _entry(scored[name].result(), ev, eval_s)
     result: dict[str, Any] = {
         "algorithms": {a: runs[0] for a, runs in per_seed.items()},
         "baselines": baselines,
