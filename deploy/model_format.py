@@ -7,12 +7,12 @@
   model-level ``metadata_props`` (each value a JSON string);
 - ``qtable.npz`` (Q-learning, SARSA): the members of :data:`NPZ_SCHEMA`, every
   one a plain array (read without pickle), the metadata as one JSON string;
-- ``qtable.h``: the greedy table as C for a microcontroller (never read here);
+- ``qtable.h``: the table and its shield as C for a microcontroller (never read here);
 - ``export_report.json``, or ``export_report.failed.json`` when parity failed.
 
 Both model files carry the same metadata object (:func:`make_metadata`): the
 format name and version, the sensor layout they were trained for, the
-run's provenance and the policy's safety stop (:data:`SAFETY_STOP_KEY`, which
+run's provenance and the policy's safety shield (:data:`SHIELD_KEY`, which
 the loaded policy applies). This module states the format and reads it; the writers
 live with the exporter (``echodrive.train.model_writers``). It is on the car's
 path: numpy and onnxruntime only, never torch, onnx, pygame, gymnasium or numba.
@@ -31,9 +31,9 @@ from typing import Any
 import numpy as np
 
 from echodrive.deploy.discretize import num_states, validate_edges
-from echodrive.deploy.safety_stop import SAFETY_STOP_OFF, check_safety_stop_m
+from echodrive.deploy.shield import NUM_ACTIONS, check_distances, stop_distances, valid_orders
 from echodrive.errors import ConfigError, ModelFormatError
-from echodrive.layout import NUM_SENSORS, Action, sensor_layout
+from echodrive.layout import NUM_SENSORS, RANGE_MAX_M, Action, sensor_layout
 
 ONNX_FILE = "policy.onnx"
 NPZ_FILE = "qtable.npz"
@@ -81,8 +81,12 @@ PROVENANCE_KEYS: tuple[str, ...] = (
     "echodrive_version",
 )
 
-#: Metadata key of the policy's safety stop [m] (``echodrive.deploy.safety_stop``);
-#: the loaded policy applies it. A model file without it has the safety stop off.
+#: Metadata key of the policy's safety shield (``echodrive.deploy.shield``): a 4 x 7
+#: table [m] of the least reading of each sensor that allows each action; the
+#: loaded policy applies it.
+SHIELD_KEY = "shield_m"
+#: The older key: one safety-stop distance [m] (``shield.stop_distances``). A model
+#: file with neither key has no shield.
 SAFETY_STOP_KEY = "safety_stop_m"
 
 ONNX_INPUT = "ranges"  # float32 [batch, 7], metres
@@ -112,6 +116,12 @@ NPZ_SCHEMA: dict[str, NpzMember] = {
     "greedy_action": NpzMember("uint8", 1, "(S,) argmax of the float Q-table, lowest id on ties"),
 }
 NPZ_KEYS: tuple[str, ...] = tuple(NPZ_SCHEMA)
+#: Written by this version, optional to read: files of older ones lack it.
+NPZ_OPTIONAL: dict[str, NpzMember] = {
+    "action_order": NpzMember(
+        "uint8", 1, "(S,) each state's actions by falling float Q, 2 bits each (shield.pack_orders)"
+    ),
+}
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,6 +134,8 @@ class QTable:
     q_fixed: np.ndarray  # int16 (S, 4)
     q_scale: float  # Q-value per least significant bit of q_fixed
     greedy_action: np.ndarray  # uint8 (S,)
+    #: uint8 (S,) packed preference orders; from ``q_fixed`` for a file without them.
+    action_order: np.ndarray
 
 
 def make_metadata(
@@ -133,9 +145,10 @@ def make_metadata(
     seed: int,
     scenario: str,
     scenario_hash: str,
-    safety_stop_m: float = SAFETY_STOP_OFF,
+    shield: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """The metadata every exported model carries: format, layout, provenance, safety stop [m]."""
+    """The metadata every exported model carries: format, layout, provenance, safety shield."""
+    table = np.zeros((NUM_ACTIONS, NUM_SENSORS), np.float32) if shield is None else shield
     from echodrive import __version__
 
     return {
@@ -148,7 +161,7 @@ def make_metadata(
         "scenario": scenario,
         "scenario_hash": scenario_hash,
         "echodrive_version": __version__,
-        SAFETY_STOP_KEY: check_safety_stop_m(safety_stop_m),
+        SHIELD_KEY: [[float(d) for d in row] for row in check_distances(table, "shield")],
     }
 
 
@@ -212,18 +225,30 @@ def check_metadata(metadata: Any, path: Path, expected: dict[str, Any] | None) -
             f"(this echodrive reads 1..{FORMAT_VERSION})"
         )
     check_layout(metadata, sensor_layout() if expected is None else expected, path)
-    safety_stop_of(metadata, path)
+    shield_of(metadata, path)
     return metadata
 
 
-def safety_stop_of(metadata: dict[str, Any], path: str | Path) -> float:
-    """The model's safety stop [m] (:data:`SAFETY_STOP_KEY`): 0 (off) when the key is absent."""
-    if SAFETY_STOP_KEY not in metadata:
-        return SAFETY_STOP_OFF
+def shield_of(metadata: dict[str, Any], path: str | Path) -> np.ndarray:
+    """The model's safety shield, float32 ``(4, 7)`` [m]: :data:`SHIELD_KEY`, else the
+    older :data:`SAFETY_STOP_KEY` as its table, else all zeros (no shield)."""
+    if SHIELD_KEY in metadata:
+        key, value = SHIELD_KEY, metadata[SHIELD_KEY]
+    elif SAFETY_STOP_KEY in metadata:
+        key, value = SAFETY_STOP_KEY, metadata[SAFETY_STOP_KEY]
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if not ok or not math.isfinite(value) or not 0.0 <= value < RANGE_MAX_M:
+            raise ModelFormatError(
+                f"{path}: metadata field {key!r} must be metres in [0, {RANGE_MAX_M:g}), "
+                f"got {value!r}"
+            )
+        value = stop_distances(float(value))
+    else:
+        return np.zeros((NUM_ACTIONS, NUM_SENSORS), np.float32)
     try:
-        return check_safety_stop_m(metadata[SAFETY_STOP_KEY])
+        return check_distances(value, f"metadata field {key!r}")
     except ConfigError as exc:
-        raise ModelFormatError(f"{path}: metadata field {SAFETY_STOP_KEY!r}: {exc}") from None
+        raise ModelFormatError(f"{path}: {exc}") from None
 
 
 # -- policy.onnx ----------------------------------------------------------------------
@@ -284,7 +309,7 @@ def read_table(path: Path, expected_layout: dict[str, Any] | None) -> QTable:
             missing = [k for k in NPZ_KEYS if k not in data.files]
             if missing:
                 raise ModelFormatError(f"{path}: npz lacks {', '.join(missing)}")
-            members = {k: data[k] for k in NPZ_KEYS}
+            members = {k: data[k] for k in (*NPZ_KEYS, *NPZ_OPTIONAL) if k in data.files}
     except ModelFormatError:
         raise
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
@@ -305,7 +330,21 @@ def read_table(path: Path, expected_layout: dict[str, Any] | None) -> QTable:
         q_fixed=members["q_fixed"],
         q_scale=float(members["q_scale"]),
         greedy_action=members["greedy_action"],
+        action_order=members.get("action_order", orders_from_fixed(members)),
     )
+
+
+def orders_from_fixed(a: dict[str, np.ndarray]) -> np.ndarray:
+    """Packed preference orders of a file without ``action_order``: its greedy action first,
+    then the others by falling ``q_fixed`` (lowest id on ties)."""
+    q = a["q_fixed"].astype(np.int64)
+    rows = np.arange(q.shape[0])
+    q[rows, a["greedy_action"].astype(np.int64)] = Q_FIXED_MAX + 1  # the greedy action leads
+    order = np.argsort(-q, axis=1, kind="stable")
+    packed = np.zeros(q.shape[0], dtype=np.int64)
+    for k in range(NUM_ACTIONS):
+        packed |= order[:, k] << (2 * k)
+    return packed.astype(np.uint8)
 
 
 def check_npz_members(path: str | Path, a: dict[str, np.ndarray]) -> None:
@@ -332,6 +371,21 @@ def check_npz_members(path: str | Path, a: dict[str, np.ndarray]) -> None:
         )
     if a["greedy_action"].size and int(a["greedy_action"].max()) >= len(Action):
         raise ModelFormatError(f"{path}: field 'greedy_action' holds an action id >= {len(Action)}")
+    if "action_order" in a:
+        order = a["action_order"]
+        if order.dtype != np.uint8 or order.shape != (rows,):
+            raise ModelFormatError(
+                f"{path}: field 'action_order' is {order.dtype} {order.shape}, "
+                f"expected uint8 ({rows},)"
+            )
+        if not valid_orders(order):
+            raise ModelFormatError(
+                f"{path}: field 'action_order' holds a byte that orders the actions with one twice"
+            )
+        if not np.array_equal(order & 3, a["greedy_action"]):
+            raise ModelFormatError(
+                f"{path}: field 'action_order' does not start with 'greedy_action'"
+            )
     scale = float(a["q_scale"])
     if not math.isfinite(scale) or scale <= 0:
         raise ModelFormatError(f"{path}: field 'q_scale' must be finite and > 0, got {scale}")

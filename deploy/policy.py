@@ -15,10 +15,10 @@ car's (``echodrive.layout.sensor_layout()`` by default) so a model trained for
 another sensor ring fails at load time, not on the road. This module must
 never import torch, pygame, gymnasium or numba: it runs on the Raspberry Pi.
 
-``act`` and ``act_batch`` apply the model's safety stop (its metadata's
-``safety_stop_m``, :mod:`echodrive.deploy.safety_stop`): STOP whenever a
-sensor within 60 degrees of the heading reads closer, 0 (or a file without
-the key) off. ``q_values`` stay the network's or table's own values.
+``act`` and ``act_batch`` apply the model's safety shield (its metadata's
+table, :mod:`echodrive.deploy.shield`): the action is the one of highest Q
+among those the shield allows on the reading; STOP is always allowed.
+``q_values`` stay the network's or table's own values.
 
 Inputs are clipped into the model's ``[range_min_m, range_max_m]``, the
 HC-SR04's domain the policy was trained on; NaN ranges raise ``ValueError``
@@ -45,9 +45,15 @@ from echodrive.deploy.model_format import (
     QTable,
     read_onnx,
     read_table,
-    safety_stop_of,
+    shield_of,
 )
-from echodrive.deploy.safety_stop import apply_safety_stop, too_close
+from echodrive.deploy.shield import (
+    allowed_actions,
+    allowed_one,
+    first_allowed,
+    shielded_greedy,
+    unpack_orders,
+)
 from echodrive.errors import ModelFormatError
 from echodrive.layout import NUM_SENSORS, Action
 
@@ -72,24 +78,36 @@ class Policy(abc.ABC):
         self.closed = False
         self.range_min_m = float(metadata["range_min_m"])  # [m]
         self.range_max_m = float(metadata["range_max_m"])  # [m]
-        self.safety_stop_m = safety_stop_of(metadata, path)  # [m]; 0: off
-        # The rule reads clipped ranges, and no clipped range is below range_min_m,
-        # so a stop at or under it never fires: act() may then test raw readings.
-        on = self.safety_stop_m > self.range_min_m
-        self._stop_m = self.safety_stop_m if on else 0.0  # [m]
+        self.shield = shield_of(metadata, path)  # float32 (4, 7) [m]; zeros: off
+        # The shield reads clipped ranges, and no clipped range is below range_min_m,
+        # so a table entry at or under it never blocks: the shield is then off.
+        self._shield_on = bool((self.shield > np.float32(self.range_min_m)).any())
+        self._rows = self.shield.tolist()  # float32 values as Python floats, for act()
 
     def act(self, ranges) -> Action:
-        """Greedy action for one ``(7,)`` reading [m], after the safety stop."""
+        """Greedy action for one ``(7,)`` reading [m] among those the shield allows."""
         return _ACTIONS[self.act_batch(np.asarray(ranges).reshape(1, NUM_SENSORS))[0]]
 
     def act_batch(self, ranges) -> np.ndarray:
-        """Greedy actions for ``(N, 7)`` readings [m] -> int64 ``(N,)``, after the safety stop."""
+        """Greedy actions for ``(N, 7)`` readings [m] -> int64 ``(N,)``, among those the
+        shield allows."""
         r = self._batch(ranges)
-        return apply_safety_stop(r, self._greedy_batch(r), self.safety_stop_m)
+        return self._shielded_batch(r, allowed_actions(r, self.shield))
+
+    def allowed(self, ranges) -> list[bool]:
+        """Which of the four actions the shield allows on one ``(7,)`` reading [m]."""
+        return allowed_one(self._clip_one(ranges), self._rows)
+
+    def _clip_one(self, ranges) -> list[float]:
+        values = np.asarray(ranges, dtype=np.float32).tolist()
+        if len(values) != NUM_SENSORS:
+            raise ValueError(f"expected {NUM_SENSORS} ranges, got {len(values)}")
+        lo, hi = float(np.float32(self.range_min_m)), float(np.float32(self.range_max_m))
+        return [lo if v < lo else hi if v > hi else v for v in values]
 
     @abc.abstractmethod
-    def _greedy_batch(self, ranges: np.ndarray) -> np.ndarray:
-        """The model's own greedy actions int64 ``(N,)`` for checked ``(N, 7)`` readings [m]."""
+    def _shielded_batch(self, ranges: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+        """int64 ``(N,)``: the best of ``allowed`` ``(N, 4)`` for checked ``(N, 7)`` readings."""
 
     def q_values(self, ranges) -> np.ndarray:
         """Q-values float32 ``(4,)`` of one ``(7,)`` reading [m]."""
@@ -171,8 +189,11 @@ class OnnxPolicy(Policy):
 
     def act(self, ranges) -> Action:
         q = self._run_one(ranges)
-        if too_close(self._x, self._stop_m):
-            return Action.STOP
+        if self._shield_on:
+            allowed = allowed_one(self._x.tolist(), self._rows)  # on the clipped copy
+            if not all(allowed):
+                best = max((a for a in range(len(_ACTIONS)) if allowed[a]), key=lambda a: q[a])
+                return _ACTIONS[best]
         return _ACTIONS[int(q.argmax())]
 
     def q_values(self, ranges) -> np.ndarray:
@@ -183,8 +204,8 @@ class OnnxPolicy(Policy):
             raise RuntimeError(f"{self.path}: policy is closed")
         return self._session.run(self._names, {ONNX_INPUT: self._batch(ranges)})[0]
 
-    def _greedy_batch(self, ranges: np.ndarray) -> np.ndarray:
-        return self.q_values_batch(ranges).argmax(axis=1).astype(np.int64)
+    def _shielded_batch(self, ranges: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+        return shielded_greedy(self.q_values_batch(ranges), allowed)
 
     def close(self) -> None:
         super().close()
@@ -210,6 +231,8 @@ class TablePolicy(Policy):
         base = len(self._edges) + 1
         self._weights = [base**i for i in range(NUM_SENSORS)]
         self._greedy = [_ACTIONS[a] for a in self.greedy_action.tolist()]
+        self.action_order = unpack_orders(table.action_order)  # int64 (S, 4)
+        self._orders = self.action_order.tolist()
         self._lo = float(np.float32(self.range_min_m))
         self._hi = float(np.float32(self.range_max_m))
 
@@ -231,11 +254,16 @@ class TablePolicy(Policy):
 
     def act(self, ranges) -> Action:
         values = np.asarray(ranges, dtype=np.float32).tolist()
-        greedy = self._greedy[self._state_of(values)]  # raises on NaN or a wrong length
-        return Action.STOP if too_close(values, self._stop_m) else greedy
+        state = self._state_of(values)  # raises on NaN or a wrong length
+        if self._shield_on:
+            allowed = allowed_one(self._clip_one(values), self._rows)
+            if not all(allowed):
+                return _ACTIONS[next(a for a in self._orders[state] if allowed[a])]
+        return self._greedy[state]
 
-    def _greedy_batch(self, ranges: np.ndarray) -> np.ndarray:
-        return self.greedy_action[state_index(ranges, self.bin_edges_m)].astype(np.int64)
+    def _shielded_batch(self, ranges: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+        orders = self.action_order[state_index(ranges, self.bin_edges_m)]
+        return first_allowed(orders, allowed)
 
     def q_values_batch(self, ranges) -> np.ndarray:
         """Dequantised Q-values ``q_fixed * q_scale`` (within half a step of the float table)."""

@@ -40,5 +40,31 @@ def onnx_model(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def forward_onnx_model(tmp_path_factory) -> Path:
+    """A network that always says FORWARD, without a safety shield, written by the
+    exporter's own writer: its episodes end on borders and obstacles within a few hundred
+    steps, which an episode-parity test needs (the trained models' shield avoids crashes)."""
+    import torch
+
+    from echodrive.atomic import atomic_write_bytes
+    from echodrive.deploy.model_format import make_metadata
+    from echodrive.layout import Action
+    from echodrive.sim import get_scenario, scenario_hash
+    from echodrive.train.learners.networks import QNetwork
+    from echodrive.train.model_writers import onnx_model_bytes
+
+    net = QNetwork(hidden=8)
+    with torch.no_grad():
+        for param in net.parameters():
+            param.zero_()
+        net.out.bias[Action.FORWARD] = 1.0
+    meta = make_metadata(algorithm="mlp-sarsa", iterations=0, seed=0, scenario="urban",
+                         scenario_hash=scenario_hash(get_scenario("urban")))  # fmt: skip
+    path = tmp_path_factory.mktemp("hil-forward") / "policy.onnx"
+    atomic_write_bytes(path, onnx_model_bytes(net, meta))
+    return path
+
+
+@pytest.fixture(scope="session")
 def table_model(tmp_path_factory) -> Path:
     return train_and_export(tmp_path_factory.mktemp("hil-q"), "q-learning", 200) / "qtable.npz"

@@ -26,7 +26,7 @@ from echodrive.firmware_bridge.device.process import (
 )
 from echodrive.hil.run import HilSpec, run_hil
 
-SEED = 10_019  # its first episode ends on a border within the run, so both kinds of end are seen
+SEED = 10_019
 STEPS = 300
 WATCHDOG_S = 0.250  # [s] the firmware's motor watchdog (docs/protocol.md)
 LOOP_TICK_S = 0.001  # [s] the firmware's main loop looks at least once per 1 ms tick
@@ -61,10 +61,12 @@ def _cycles(folder) -> list[tuple[int, tuple[int, ...], int]]:
 
 
 def test_firmware_lockstep_gives_the_emulators_episodes_exactly(
-    firmware_built, onnx_model, tmp_path
+    firmware_built, forward_onnx_model, tmp_path
 ):
     """Same model, seed and steps: the firmware on simavr and the Python emulator
-    produce the same sweeps, the same actions and the same episodes, exactly."""
+    produce the same sweeps, the same actions and the same episodes, exactly. The
+    model drives on into whatever is ahead, so episodes end within the run."""
+    onnx_model = forward_onnx_model
     runs = {}
     for device in (Device.FIRMWARE, Device.EMULATOR):
         out = tmp_path / device.value
@@ -81,7 +83,8 @@ def test_firmware_lockstep_gives_the_emulators_episodes_exactly(
         runs[device] = (emu["episodes"], _cycles(out))
     (fw_episodes, fw_cycles), (emu_episodes, emu_cycles) = runs.values()
     assert len(fw_cycles) == STEPS and fw_cycles == emu_cycles  # sweep for sweep, action for action
-    assert fw_episodes == emu_episodes and fw_episodes[0]["outcome"] == "FN"
+    assert fw_episodes == emu_episodes and len(fw_episodes) >= 2
+    assert {e["outcome"] for e in fw_episodes} & {"FP", "FN"}  # crashes, ended the same way
 
 
 def test_sigkill_of_the_runtime_firmware_watchdog_stops_the_motors(

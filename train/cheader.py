@@ -1,21 +1,26 @@
 """A Q-table as a C header, so a microcontroller can drive with no runtime at all.
 
 ``render_c_header`` turns a table policy's arrays into ``qtable.h``: ``static
-const`` arrays of the bin edges in whole millimetres and of the greedy action
-per state (optionally the int16 fixed-point Q-values), their sizes as macros,
-and two ``static inline`` functions::
+const`` arrays of the bin edges in whole millimetres, of each state's actions
+in order of preference (one byte per state, 2 bits per action, best first)
+and of the safety shield in millimetres (optionally the int16 fixed-point
+Q-values), their sizes as macros, and three ``static inline`` functions::
 
     uint32_t echodrive_qtable_state(const uint16_t range_mm[7]);
+    uint8_t  echodrive_shield_allows(uint8_t action, const uint16_t range_mm[7]);
     uint8_t  echodrive_qtable_action(const uint16_t range_mm[7]);
+
+``echodrive_qtable_action`` is the whole policy, as the car runs it in
+Python: the first action of the state's order that the shield allows.
 
 The state rule is ``discretize.state_index`` on millimetres: sensor ``i``'s bin
 is the number of edges ``<= range_mm[i]``, sensor 0 the least significant
 base-``B`` digit. The millimetre edges come from ``model_format.edges_to_mm``, so a
 reading of ``m`` mm picks the same action in C as ``float32(m / 1000)`` metres
-does in Python. The greedy table is the float table's argmax (lowest id on
-ties), so no fixed-point rounding enters the C path. The policy's safety
-stop is ``ECHODRIVE_SAFETY_STOP_MM``, which the C consumer applies itself: the
-lookup functions return the table's own action.
+does in Python. The orders come from the float table (lowest id first on
+ties), so no fixed-point rounding enters the C path; the shield's entries are
+rounded the same way as the edges, so ``range_mm >= shield_mm`` exactly when
+``float32(range_mm / 1000) >= shield_m``.
 
 ``compile_lookup`` and ``run_lookup`` build a tiny driver around the header
 with the system C compiler; the exporter and the tests use them to compare the
@@ -32,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from echodrive.deploy.model_format import HEADER_FILE, edges_to_mm, safety_stop_of
-from echodrive.deploy.safety_stop import SAFETY_STOP_MAX_ANGLE_DEG, SAFETY_STOP_SENSORS
+from echodrive.deploy.model_format import HEADER_FILE, edges_to_mm, shield_of
+from echodrive.deploy.shield import valid_orders
 from echodrive.layout import ACTION_NAMES, NUM_SENSORS, Action
 
 PREFIX = "ECHODRIVE_QTABLE"
@@ -68,40 +73,29 @@ def _rows(q: np.ndarray, per_line: int = 4) -> str:
     return ",\n".join("    " + line for line in lines)
 
 
-def safety_stop_mm(metadata: dict) -> int:
-    """The metadata's safety stop as whole millimetres: ``range_mm < it`` exactly when
-    ``float32(range_mm / 1000) < safety_stop_m`` (the ``edges_to_mm`` rounding); 0: off."""
-    stop_m = safety_stop_of(metadata, HEADER_FILE)
-    return int(edges_to_mm(np.array([stop_m], dtype=np.float32))[0]) if stop_m > 0 else 0
-
-
-def _safety_stop_lines(metadata: dict) -> list[str]:
-    sensors = ", ".join(str(i) for i in SAFETY_STOP_SENSORS)
-    return [
-        f"/* Safety stop [mm], part of the policy: a consumer must send STOP ({int(Action.STOP)})",
-        f" * whenever range_mm[i] < ECHODRIVE_SAFETY_STOP_MM for any sensor i in {{{sensors}}}",
-        f" * (|angle| <= {SAFETY_STOP_MAX_ANGLE_DEG:g} deg), whatever echodrive_qtable_action()",
-        " * returns; the lookup below is the table alone. 0 means off. */",
-        f"#define ECHODRIVE_SAFETY_STOP_MM {safety_stop_mm(metadata)}",
-        "",
-    ]
+def shield_mm(metadata: dict) -> np.ndarray:
+    """The metadata's shield as whole millimetres, uint16 ``(4, 7)``: ``range_mm >= it``
+    exactly when ``float32(range_mm / 1000) >= shield_m`` (the ``edges_to_mm`` rounding)."""
+    table = shield_of(metadata, HEADER_FILE)
+    return edges_to_mm(table.reshape(-1)).reshape(table.shape)
 
 
 def render_c_header(
     *,
     bin_edges_mm: np.ndarray,
-    greedy_action: np.ndarray,
+    action_order: np.ndarray,
     metadata: dict,
     q_fixed: np.ndarray | None = None,
     q_scale: float | None = None,
 ) -> str:
     """The text of ``qtable.h``; Q-values are included only when ``q_fixed`` is given."""
     edges = np.asarray(bin_edges_mm, dtype=np.uint16)
-    greedy = np.asarray(greedy_action, dtype=np.uint8)
+    order = np.asarray(action_order, dtype=np.uint8)
     base = len(edges) + 1
     states = base**NUM_SENSORS
-    if greedy.shape != (states,):
-        raise ValueError(f"greedy_action has shape {greedy.shape}, expected ({states},)")
+    if order.shape != (states,) or not valid_orders(order):
+        raise ValueError(f"action_order has shape {order.shape} or a byte that is no order")
+    shield = shield_mm(metadata)
     about = ", ".join(
         f"{k}={metadata[k]}"
         for k in ("algorithm", "scenario", "scenario_hash", "iterations", "seed")
@@ -115,7 +109,8 @@ def render_c_header(
         f"/* echodrive {metadata.get('echodrive_version', '?')}; actions: {actions}. */",
         f"/* Sensor i at angles [deg] {{{angles}}}; index 0 is the rightmost. */",
         "/* State: bin_i = number of edges <= range_mm[i]; state = sum bin_i * BINS^i.",
-        " * Greedy action = argmax of the float Q-table, lowest action id on ties. */",
+        " * Order: the state's actions by falling float Q (lowest id first on ties),",
+        " * 2 bits each, best in bits 0-1. */",
         f"#ifndef {PREFIX}_H",
         f"#define {PREFIX}_H",
         "",
@@ -127,15 +122,20 @@ def render_c_header(
         f"#define {PREFIX}_NUM_STATES {states}u",
         f"#define {PREFIX}_NUM_ACTIONS {len(Action)}u",
         "",
-        *_safety_stop_lines(metadata),
+        "/* Safety shield [mm], part of the policy: action a is allowed when",
+        " * range_mm[i] >= echodrive_shield_mm[a][i] for every sensor i. STOP's row is 0. */",
+        f"static const uint16_t echodrive_shield_mm[{PREFIX}_NUM_ACTIONS][{PREFIX}_NUM_SENSORS] = {{",
+        _rows(shield, per_line=1),
+        "};",
+        "",
         "/* Bin edges [mm], ascending. */",
         f"static const uint16_t echodrive_qtable_edges_mm[{PREFIX}_NUM_EDGES] = {{",
         _array(edges),
         "};",
         "",
-        "/* Greedy action per state. */",
-        f"static const uint8_t echodrive_qtable_greedy[{PREFIX}_NUM_STATES] = {{",
-        _array(greedy),
+        "/* Actions per state in order of preference. */",
+        f"static const uint8_t echodrive_qtable_order[{PREFIX}_NUM_STATES] = {{",
+        _array(order),
         "};",
         "",
     ]
@@ -167,9 +167,27 @@ def render_c_header(
         "    return state;",
         "}",
         "",
-        "/* Greedy action (0..3) for seven ranges [mm]. */",
+        "/* Whether the safety shield allows action a (0..3) on seven ranges [mm]. */",
+        "static inline uint8_t echodrive_shield_allows(uint8_t a, const uint16_t range_mm[7]) {",
+        f"    for (uint32_t i = 0u; i < {PREFIX}_NUM_SENSORS; ++i) {{",
+        "        if (range_mm[i] < echodrive_shield_mm[a][i]) {",
+        "            return 0u;",
+        "        }",
+        "    }",
+        "    return 1u;",
+        "}",
+        "",
+        "/* The policy's action (0..3) for seven ranges [mm]: the state's most preferred",
+        " * action that the shield allows. */",
         "static inline uint8_t echodrive_qtable_action(const uint16_t range_mm[7]) {",
-        "    return echodrive_qtable_greedy[echodrive_qtable_state(range_mm)];",
+        "    uint8_t order = echodrive_qtable_order[echodrive_qtable_state(range_mm)];",
+        f"    for (uint32_t k = 0u; k < {PREFIX}_NUM_ACTIONS; ++k) {{",
+        "        uint8_t a = (uint8_t)((order >> (2u * k)) & 3u);",
+        "        if (echodrive_shield_allows(a, range_mm)) {",
+        "            return a;",
+        "        }",
+        "    }",
+        f"    return {int(Action.STOP)}u; /* not reached: STOP is always allowed */",
         "}",
         "",
         f"#endif /* {PREFIX}_H */",

@@ -200,13 +200,14 @@ def load_checkpoint(run_dir: str | Path, config: dict[str, Any]) -> Checkpoint:
 class TrainedModel:
     """The greedy part of a checkpoint: a Q-table with its bin edges, or a Q-network.
 
-    ``safety_stop_m`` is the run's safety stop (``deploy/safety_stop.py``), part of its policy.
+    ``shield`` is the run's safety shield (``deploy/shield.py``), part of its
+    policy: float32 ``(4, 7)`` least readings [m] per action; None (or zeros): off.
     """
 
     q_network: QNetwork | None = None
     q_table: np.ndarray | None = None  # (states, 4) float64
     bin_edges: np.ndarray | None = None  # float32 [m]
-    safety_stop_m: float = 0.0  # [m]; 0: off
+    shield: np.ndarray | None = None  # float32 (4, 7) [m]
 
 
 @dataclass(frozen=True)
@@ -223,7 +224,7 @@ class RunArtifacts:
     q_network: QNetwork | None
     q_table: np.ndarray | None
     bin_edges: np.ndarray | None
-    safety_stop_m: float = 0.0  # [m]; 0: off
+    shield: np.ndarray | None = None  # float32 (4, 7) [m], see TrainedModel
 
     @property
     def learner(self) -> LearnerSpec:
@@ -232,7 +233,7 @@ class RunArtifacts:
 
     @property
     def model(self) -> TrainedModel:
-        return TrainedModel(self.q_network, self.q_table, self.bin_edges, self.safety_stop_m)
+        return TrainedModel(self.q_network, self.q_table, self.bin_edges, self.shield)
 
 
 def load_run(run_dir: str | Path) -> RunArtifacts:
@@ -252,5 +253,5 @@ def load_run(run_dir: str | Path) -> RunArtifacts:
         q_network=model.q_network,
         q_table=model.q_table,
         bin_edges=model.bin_edges,
-        safety_stop_m=model.safety_stop_m,
+        shield=model.shield,
     )

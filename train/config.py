@@ -19,11 +19,12 @@ from typing import Any, TypeVar
 import numpy as np
 
 from echodrive.deploy.discretize import validate_edges
-from echodrive.deploy.safety_stop import DEFAULT_SAFETY_STOP_M, SAFETY_STOP_OFF, check_safety_stop_m
+from echodrive.deploy.shield import DEFAULT_SHIELD_MARGIN_M, check_margin_m
 from echodrive.errors import ConfigError
-from echodrive.layout import SENSOR_ANGLES_DEG
+from echodrive.layout import RANGE_MAX_M, SENSOR_ANGLES_DEG
 
 PRESETS: tuple[str, ...] = ("default", "paper")
+SAFETY_STOP_OFF = 0.0  # [m] ``safety_stop_m`` of a run without the older stop
 #: The paper's training budget: 17,500 iterations, one episode each (Table 1).
 PAPER_ITERATIONS = 17_500
 #: Training-episode step limit; the paper's TP is "reached the limit uncrashed".
@@ -83,25 +84,47 @@ class RewardShaping:
     #: keeping its lane has the border 0.8 m off its -75 degree sensor.
     near_m: float = 0.0  # [m]
     near_per_m: float = 0.0  # [reward / m]
+    #: A cost for standing still too long: ``stall_cost`` is added each time the
+    #: car completes ``stall_steps`` consecutive STOP steps (chosen or forced by
+    #: the safety stop), so a car that waits for a gap pays nothing, and one that
+    #: has parked itself where it can never move again pays a crash's worth
+    #: every ``stall_steps``. 0 steps: off.
+    stall_steps: int = 0  # [steps]
+    stall_cost: float = 0.0  # [reward]
 
     @property
     def uses_ranges(self) -> bool:
         return self.near_m > 0.0 and self.near_per_m != 0.0
 
+    @property
+    def uses_stalls(self) -> bool:
+        return self.stall_steps > 0 and self.stall_cost != 0.0
+
     def shaped(
-        self, reward: np.ndarray, progress_m: np.ndarray, ranges_m: np.ndarray | None
+        self,
+        reward: np.ndarray,
+        progress_m: np.ndarray,
+        ranges_m: np.ndarray | None,
+        still_steps: np.ndarray | None = None,
     ) -> np.ndarray:
-        """The learner's reward for one vector step; ``ranges_m`` are the readings it led to."""
+        """The learner's reward for one vector step.
+
+        ``ranges_m`` are the readings the step led to; ``still_steps`` how many
+        consecutive STOP steps each car has made, this one included.
+        """
         out = reward
         if self.progress_per_m != 0.0 or self.step != 0.0:
             out = out + self.step + self.progress_per_m * np.asarray(progress_m)
         if self.uses_ranges and ranges_m is not None:
             nearest = np.asarray(ranges_m)[:, FRONT_SENSORS].min(axis=1)
             out = out - self.near_per_m * np.maximum(0.0, self.near_m - nearest)
+        if self.uses_stalls and still_steps is not None:
+            due = (still_steps > 0) & (still_steps % self.stall_steps == 0)
+            out = out + np.where(due, self.stall_cost, 0.0)
         return out
 
     def validate(self) -> None:
-        for name in ("progress_per_m", "step", "near_m", "near_per_m"):
+        for name in ("progress_per_m", "step", "near_m", "near_per_m", "stall_cost"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and abs(v) <= 1e4):
                 raise ConfigError(
@@ -109,6 +132,10 @@ class RewardShaping:
                 )
         if self.near_m < 0.0:
             raise ConfigError(f"reward near_m must be >= 0, got {self.near_m}")
+        if not isinstance(self.stall_steps, int) or isinstance(self.stall_steps, bool):
+            raise ConfigError(f"reward stall_steps must be an integer, got {self.stall_steps!r}")
+        if self.stall_steps < 0:
+            raise ConfigError(f"reward stall_steps must be >= 0, got {self.stall_steps}")
 
 
 #: No shaping: the paper's reward exactly.
@@ -145,11 +172,18 @@ class TabularHyperparameters:
     reward: RewardShaping = DRIVING_REWARD
     #: Initial Q of FORWARD, LEFT and RIGHT; STOP starts at 0 (see ``INITIAL_Q_MOVE``).
     initial_q_move: float = 0.0  # [reward units]
-    #: The safety stop's distance (``deploy/safety_stop.py``); 0 turns it off.
-    safety_stop_m: float = DEFAULT_SAFETY_STOP_M  # [m]
+    #: The safety shield's margin (``deploy/shield.py``); None turns the geometric shield off.
+    shield_margin_m: float | None = DEFAULT_SHIELD_MARGIN_M  # [m]
+    #: Also block walkers hidden in the gaps between the cones (about 0.76 m kept
+    #: clear ahead instead of 0.43 m): no walker is ever touched, but a policy
+    #: trained without it stalls wherever the roads are narrow.
+    shield_blind_gaps: bool = False
+    #: The older single-distance safety stop, kept so runs trained with it read back
+    #: as they were; 0: off. Not used together with ``shield_margin_m``.
+    safety_stop_m: float = SAFETY_STOP_OFF  # [m]
 
     def validate(self) -> None:
-        check_safety_stop_m(self.safety_stop_m)
+        _check_shield(self.shield_margin_m, self.safety_stop_m, self.shield_blind_gaps)
         _check_unit("learning_rate", self.learning_rate)
         _check_unit("discount", self.discount)
         _check_positive("num_envs", self.num_envs)
@@ -174,10 +208,14 @@ class MlpHyperparameters:
     #: Adam step size (Table 2 says 0.9: see module doc); 3e-4 learned faster
     #: than 1e-3 over 3,000 episodes, and Huber loss learned slower than MSE.
     learning_rate: float = 3e-4
-    #: Table 2 says 0.1 (see module doc). 0.95 did better over 6,000 episodes
-    #: (trailing F1 0.69 vs 0.57) but worse over the paper's 17,500 (cumulative
-    #: 0.316 vs 0.321, trailing 0.25 vs 0.41, held-out F1 0.18 vs 0.62).
-    discount: float = 0.9
+    #: Table 2 says 0.1 (see module doc). A car that must see a corner or a
+    #: dead end coming needs a horizon of tens of steps: with the driving reward,
+    #: 0.99 against 0.9 (seed 0, urban, held-out drives) made a median 0.83 km
+    #: of collision-free progress against 0.35 km over 6,000 episodes and
+    #: 0.71 km against 0.62 km over 17,500, at 0.35 against 0.47 collisions per
+    #: km. (The tabular learners keep Algorithm 1's 0.9: at 0.99 SARSA learned
+    #: to park.)
+    discount: float = 0.99
     epsilon: EpsilonSchedule = EpsilonSchedule(start=0.1, end=0.0, decay_episodes=500)
     #: Parallel episodes; with one gradient step per vector step, 64 ran ~2.5x
     #: the env steps/s of 32 and learned about as well per episode.
@@ -209,11 +247,18 @@ class MlpHyperparameters:
     #: Factor on the last layer's initial weights: small, so the biases' prior
     #: decides the first actions rather than the random weights.
     output_init_gain: float = 1.0
-    #: The safety stop's distance (``deploy/safety_stop.py``); 0 turns it off.
-    safety_stop_m: float = DEFAULT_SAFETY_STOP_M  # [m]
+    #: The safety shield's margin (``deploy/shield.py``); None turns the geometric shield off.
+    shield_margin_m: float | None = DEFAULT_SHIELD_MARGIN_M  # [m]
+    #: Also block walkers hidden in the gaps between the cones (about 0.76 m kept
+    #: clear ahead instead of 0.43 m): no walker is ever touched, but a policy
+    #: trained without it stalls wherever the roads are narrow.
+    shield_blind_gaps: bool = False
+    #: The older single-distance safety stop, kept so runs trained with it read back
+    #: as they were; 0: off. Not used together with ``shield_margin_m``.
+    safety_stop_m: float = SAFETY_STOP_OFF  # [m]
 
     def validate(self) -> None:
-        check_safety_stop_m(self.safety_stop_m)
+        _check_shield(self.shield_margin_m, self.safety_stop_m, self.shield_blind_gaps)
         if not 0.0 < self.learning_rate <= 10.0:
             raise ConfigError(f"learning_rate must be in (0, 10], got {self.learning_rate}")
         _check_unit("discount", self.discount)
@@ -245,18 +290,32 @@ class MlpHyperparameters:
 #: values under both presets; ``paper`` drops the reward shaping and the safety stop.
 TABULAR_PRESETS: dict[str, TabularHyperparameters] = {
     "default": TabularHyperparameters(),
-    "paper": TabularHyperparameters(reward=PAPER_REWARD, safety_stop_m=SAFETY_STOP_OFF),
+    "paper": TabularHyperparameters(reward=PAPER_REWARD, shield_margin_m=None),
 }
 MLP_PRESETS: dict[str, MlpHyperparameters] = {
     "default": MlpHyperparameters(),
     # Table 2, literally, and the paper's reward
     "paper": MlpHyperparameters(
-        learning_rate=0.9, discount=0.1, reward=PAPER_REWARD, safety_stop_m=SAFETY_STOP_OFF
+        learning_rate=0.9, discount=0.1, reward=PAPER_REWARD, shield_margin_m=None
     ),
 }
 
 
 Hyperparameters = TabularHyperparameters | MlpHyperparameters
+
+
+def _check_shield(margin_m: float | None, stop_m: float, blind_gaps: bool) -> None:
+    if not isinstance(blind_gaps, bool):
+        raise ConfigError(f"shield_blind_gaps must be true or false, got {blind_gaps!r}")
+    if margin_m is not None:
+        check_margin_m(margin_m)
+    ok = isinstance(stop_m, (int, float)) and not isinstance(stop_m, bool)
+    if not ok or not math.isfinite(stop_m) or not 0.0 <= stop_m < RANGE_MAX_M:
+        raise ConfigError(
+            f"safety_stop_m must be a number of metres in [0, {RANGE_MAX_M:g}), got {stop_m!r}"
+        )
+    if margin_m is not None and stop_m > SAFETY_STOP_OFF:
+        raise ConfigError("shield_margin_m and safety_stop_m are two safety rules: set one")
 
 
 def _check_unit(name: str, value: float) -> None:
@@ -294,8 +353,11 @@ def hyperparameters_from_json(cls: type[H], data: Any, source: str, algo: str) -
             kwargs["epsilon"] = EpsilonSchedule(**kwargs["epsilon"])
         # A config.json written before reward shaping existed trained on the paper's reward.
         kwargs["reward"] = RewardShaping(**kwargs["reward"]) if "reward" in kwargs else PAPER_REWARD
-        # ... and one written before the safety stop existed trained without it.
+        # ... one written before the safety stop existed trained without it, and one
+        # written before the geometric shield existed trained with its stop alone.
         kwargs.setdefault("safety_stop_m", SAFETY_STOP_OFF)
+        kwargs.setdefault("shield_margin_m", None)
+        kwargs.setdefault("shield_blind_gaps", False)
         if "bin_edges_m" in kwargs:
             kwargs["bin_edges_m"] = tuple(float(e) for e in kwargs["bin_edges_m"])
         hp = cls(**kwargs)

@@ -92,7 +92,7 @@ def run_metadata(art: RunArtifacts) -> dict[str, Any]:
         seed=art.seed,
         scenario=art.scenario,
         scenario_hash=art.scenario_hash,
-        safety_stop_m=art.safety_stop_m,
+        shield=art.shield,
     )
 
 
@@ -105,7 +105,7 @@ def _scenario_matches(art: RunArtifacts) -> bool:
 def _stage_onnx(art: RunArtifacts, stage: Path, metadata: dict, states: ParityStates) -> dict:
     atomic_write_bytes(stage / ONNX_FILE, model_writers.onnx_model_bytes(art.q_network, metadata))
     with load_policy(stage / ONNX_FILE) as policy:
-        parity = onnx_parity(policy, art.q_network, states, safety_stop_m=art.safety_stop_m)
+        parity = onnx_parity(policy, art.q_network, states, shield=art.shield)
     return {
         "exporter": ONNX_EXPORTER,
         "opset": model_writers.OPSET,
@@ -121,7 +121,7 @@ def _stage_table(
     atomic_write_bytes(stage / NPZ_FILE, model_writers.qtable_npz_bytes(table))
     text = cheader.render_c_header(
         bin_edges_mm=table.bin_edges_mm,
-        greedy_action=table.greedy_action,
+        action_order=table.action_order,
         metadata=metadata,
         q_fixed=table.q_fixed if header_q_values else None,
         q_scale=table.q_scale,
@@ -140,7 +140,7 @@ def _stage_table(
                     f"generated {HEADER_FILE} does not compile: {exc.stderr.decode()[:2000]}"
                 ) from exc
         parity = table_parity(
-            art.q_table, art.bin_edges, policy, states, exe, reason, safety_stop_m=art.safety_stop_m
+            art.q_table, art.bin_edges, policy, states, exe, reason, shield=art.shield
         )
     return {"q_scale": table.q_scale, "c_compiler": compiler, **parity}
 

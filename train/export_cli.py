@@ -13,6 +13,10 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
+from echodrive.layout import Action
+
 #: Above this share of never-trained table rows the export warns.
 UNTRAINED_WARN_FRACTION = 0.5
 
@@ -108,10 +112,16 @@ def cmd_export(args: argparse.Namespace) -> int:
             f"{p['dequantized_argmax_differs_rows']} of {p['table_rows']:,} rows "
             f"({p['rows_all_tied']:,} rows all tied -> lowest action id)"
         )
-    stop = p["loaded_safety_stop_m"]
+    shield = np.asarray(p["loaded_shield_m"], dtype=np.float32)
     print(
-        f"safety stop: {f'STOP below {stop:g} m ahead' if stop > 0 else 'off'} in the model "
-        f"(trained with {p['safety_stop_m']:g} m)"
+        "safety shield: "
+        + (
+            f"moving needs {shield[Action.FORWARD, 3]:.3f} m straight ahead, "
+            f"{shield[Action.FORWARD, 0]:.3f} m at -75 deg (table of 4 x 7 in the metadata)"
+            if shield.any()
+            else "off"
+        )
+        + f"; matches training: {p['shield_matches']}"
     )
     print(f"report: {args.out / REPORT_FILE} (passed: {report['passed']})")
     return 0

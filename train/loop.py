@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 
 from echodrive.atomic import write_json_atomic
-from echodrive.deploy.safety_stop import apply_safety_stop
+from echodrive.deploy.shield import allowed_actions, shielded_explore
+from echodrive.layout import Action
 from echodrive.train.checkpoint import (
     CONFIG_FILE,
     METRICS_FILE,
@@ -31,7 +32,7 @@ from echodrive.train.checkpoint import (
     load_checkpoint,
 )
 from echodrive.train.learners import learner_spec
-from echodrive.train.learners.base import Learner, Transition, epsilon_greedy
+from echodrive.train.learners.base import Learner, Transition, shield_for
 from echodrive.train.metrics import Readings
 from echodrive.train.metrics_csv import EpisodeRecord, append_metrics, truncate_metrics
 
@@ -191,25 +192,36 @@ def _restore(run_dir: Path, config: dict, learner: Learner, rng: np.random.Gener
 class _Stepper:
     """Steps the vector env under the behaviour policy and feeds the learner.
 
-    The behaviour policy is epsilon-greedy followed by the safety stop
-    (``hp.safety_stop_m``), so the actions stored and learned from, ``a`` and
-    SARSA's ``a'``, are the ones the car would take.
+    The behaviour policy is epsilon-greedy among the actions the safety shield
+    (``shield``, ``deploy/shield.py``) allows, so the actions stored and
+    learned from, ``a`` and SARSA's ``a'``, are ones the car could take.
     """
 
     def __init__(
-        self, env, learner: Learner, hp: Any, rng: np.random.Generator, run: _Run, reset_seed: int
+        self,
+        env,
+        learner: Learner,
+        hp: Any,
+        shield: np.ndarray,
+        rng: np.random.Generator,
+        run: _Run,
+        reset_seed: int,
     ) -> None:
         self.env, self.learner, self.hp, self.rng, self.run = env, learner, hp, rng, run
+        self.shield = shield
         obs, _ = env.reset(seed=reset_seed)
         self.feats = learner.features(obs)
         self.epsilon = hp.epsilon.value(run.readings.episodes)
-        self.actions = self.behave(self.feats, obs)
+        self.actions, _ = self.behave(self.feats, obs)
         self.ep_return = np.zeros(hp.num_envs, dtype=np.float64)
+        self.still = np.zeros(hp.num_envs, dtype=np.int64)  # consecutive STOP steps per env
 
-    def behave(self, feats: np.ndarray, ranges_m: np.ndarray) -> np.ndarray:
-        """Epsilon-greedy actions in ``feats``, then the safety stop on the readings they came from."""
-        actions = epsilon_greedy(self.learner.greedy(feats), self.epsilon, self.rng)
-        return apply_safety_stop(ranges_m, actions, self.hp.safety_stop_m)
+    def behave(self, feats: np.ndarray, ranges_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Epsilon-greedy actions in ``feats`` among those the shield allows on ``ranges_m``,
+        and that ``(N, 4)`` mask."""
+        allowed = allowed_actions(ranges_m, self.shield)
+        greedy = self.learner.greedy(feats, allowed)
+        return shielded_explore(greedy, allowed, self.epsilon, self.rng), allowed
 
     def step(self, budget: int) -> int:
         """One vector step and one learner update; returns the episodes counted."""
@@ -222,7 +234,9 @@ class _Stepper:
         if self.hp.reward.uses_ranges:
             arrived = obs.copy()
             arrived[done] = info["final_obs"][done]
-        reward = self.hp.reward.shaped(reward, info["progress_m"], arrived)
+        self.still = np.where(self.actions == Action.STOP, self.still + 1, 0)
+        reward = self.hp.reward.shaped(reward, info["progress_m"], arrived, self.still)
+        self.still[done] = 0
         self.ep_return += reward
         next_feats = learner.features(obs)
         boot_feats, boot_obs = next_feats, obs
@@ -230,9 +244,11 @@ class _Stepper:
             boot_feats, boot_obs = next_feats.copy(), obs.copy()
             boot_obs[done] = info["final_obs"][done]
             boot_feats[done] = learner.features(boot_obs[done])
-        next_actions = self.behave(boot_feats, boot_obs)
+        next_actions, next_allowed = self.behave(boot_feats, boot_obs)
         loss = learner.update(
-            Transition(self.feats, self.actions, reward, boot_feats, next_actions, terminated)
+            Transition(
+                self.feats, self.actions, reward, boot_feats, next_actions, terminated, next_allowed
+            )
         )
         if loss is not None:
             run.loss_sum += loss
@@ -245,7 +261,7 @@ class _Stepper:
             self.epsilon = self.hp.epsilon.value(run.readings.episodes)
             learner.schedule(run.readings.episodes, budget)
             # Fresh episodes start with an action chosen in their own first state.
-            next_actions[rows] = self.behave(next_feats[rows], obs[rows])
+            next_actions[rows] = self.behave(next_feats[rows], obs[rows])[0]
         self.feats, self.actions = next_feats, next_actions
         return counted
 
@@ -300,8 +316,9 @@ def train_run(
     interrupted = False
     try:
         learner.schedule(run.readings.episodes, budget)
+        shield = shield_for(hp, config["scenario"])
         stepper = _Stepper(
-            env, learner, hp, rng, run, train_reset_seed(seed, run.readings.episodes)
+            env, learner, hp, shield, rng, run, train_reset_seed(seed, run.readings.episodes)
         )
         while run.readings.episodes < budget:
             if should_stop():

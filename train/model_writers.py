@@ -28,6 +28,7 @@ import numpy as np
 from echodrive.deploy.discretize import num_states, validate_edges
 from echodrive.deploy.model_format import (
     NPZ_FILE,
+    NPZ_OPTIONAL,
     NPZ_SCHEMA,
     ONNX_INPUT,
     ONNX_OUTPUT,
@@ -36,6 +37,7 @@ from echodrive.deploy.model_format import (
     check_npz_members,
     edges_to_mm,
 )
+from echodrive.deploy.shield import pack_orders
 from echodrive.errors import ConfigError, ModelFormatError
 from echodrive.layout import NUM_SENSORS, RANGE_MAX_M, Action
 
@@ -74,6 +76,7 @@ def make_qtable(q_table: np.ndarray, bin_edges_m, metadata: dict[str, Any]) -> Q
         q_fixed=fixed,
         q_scale=scale,
         greedy_action=q.argmax(axis=1).astype(np.uint8),  # lowest id wins ties
+        action_order=pack_orders(q),  # from the float table: no fixed-point rounding
     )
 
 
@@ -86,10 +89,11 @@ def npz_members(table: QTable) -> dict[str, np.ndarray]:
         "q_fixed": table.q_fixed,
         "q_scale": table.q_scale,
         "greedy_action": table.greedy_action,
+        "action_order": table.action_order,
     }
     return {
         name: np.asarray(values[name], dtype=None if member.dtype == "str" else member.dtype)
-        for name, member in NPZ_SCHEMA.items()
+        for name, member in {**NPZ_SCHEMA, **NPZ_OPTIONAL}.items()
     }
 
 

@@ -6,10 +6,9 @@ simulator rollouts with random actions (the readings a car meets), half
 uniform in ``[RANGE_MIN_M, RANGE_MAX_M]`` (the corners rollouts rarely visit).
 The ONNX check compares Q-values with torch; the table check compares greedy
 actions of the float table, the npz and the compiled C lookup. Actions are
-compared with the run's safety stop (``deploy/safety_stop.py``) applied on
-both sides: the trained policy's and the loaded model's, which reads it from
-the file's metadata. The C lookup is the raw table (its consumer applies the
-stop, see ``cheader``), so it is compared with the raw float table.
+compared with the run's safety shield (``deploy/shield.py``) applied on every
+side: the trained policy's, the loaded model's (from the file's metadata) and
+the C lookup's (the header's own table, ``cheader``).
 """
 
 from __future__ import annotations
@@ -22,7 +21,7 @@ import numpy as np
 
 from echodrive.deploy.discretize import state_index
 from echodrive.deploy.policy import Policy, TablePolicy
-from echodrive.deploy.safety_stop import apply_safety_stop
+from echodrive.deploy.shield import allowed_actions, shielded_greedy
 from echodrive.errors import ConfigError
 from echodrive.firmware_bridge.fields import metres_to_mm
 from echodrive.layout import NUM_SENSORS, RANGE_MAX_M, RANGE_MIN_M
@@ -98,17 +97,25 @@ def _single_sample(policy: Policy, states: np.ndarray, batch_actions: np.ndarray
     return mismatches, np.stack([policy.q_values(states[i]) for i in range(n)])
 
 
-def _safety_stop_report(policy: Policy, safety_stop_m: float) -> dict[str, Any]:
-    """The trained and the loaded safety stop [m]; they must be equal."""
+def _shield_report(policy: Policy, shield: np.ndarray | None) -> dict[str, Any]:
+    """The trained and the loaded safety shield (4 x 7 [m]); they must be equal."""
+    trained = np.zeros_like(policy.shield) if shield is None else np.asarray(shield, np.float32)
     return {
-        "safety_stop_m": safety_stop_m,
-        "loaded_safety_stop_m": policy.safety_stop_m,
-        "safety_stop_matches": policy.safety_stop_m == safety_stop_m,
+        "shield_m": trained.tolist(),
+        "loaded_shield_m": policy.shield.tolist(),
+        "shield_matches": bool(np.array_equal(policy.shield, trained)),
     }
 
 
+def _shielded(q: np.ndarray, ranges: np.ndarray, shield: np.ndarray | None) -> np.ndarray:
+    """The trained policy's actions: the best of what ``shield`` allows on ``ranges``."""
+    if shield is None:
+        return q.argmax(axis=1)
+    return shielded_greedy(q, allowed_actions(ranges, shield))
+
+
 def onnx_parity(
-    policy: Policy, net: Any, states: ParityStates, *, safety_stop_m: float
+    policy: Policy, net: Any, states: ParityStates, *, shield: np.ndarray | None
 ) -> dict[str, Any]:
     """Compare the loaded ONNX policy with the torch network on every parity state.
 
@@ -119,8 +126,8 @@ def onnx_parity(
     distances from the float64 result are reported to show that noise floor.
     A greedy flip needs torch's two best Q-values within ``2 * max|dQ|``;
     such near-tie flips are counted, never hidden, and any other flip fails.
-    The actions, safety stop applied (``safety_stop_m`` [m] trained, the
-    file's own loaded), are held to the same rule.
+    The actions, safety shield applied (``shield`` trained, the file's own
+    loaded), are held to the same rule.
     """
     s = states.all
     q_t = _torch_q(net, s).astype(np.float32)
@@ -134,7 +141,7 @@ def onnx_parity(
     top2 = np.sort(q_t, axis=1)[:, -2:]
     near_tie = (top2[:, 1] - top2[:, 0]) <= 2 * limit
     flip = q_t.argmax(axis=1) != q_o.argmax(axis=1)
-    trained_actions = apply_safety_stop(s, q_t.argmax(axis=1), safety_stop_m)
+    trained_actions = _shielded(q_t, s, shield)
     loaded_actions = np.concatenate(
         [policy.act_batch(s[i : i + _CHUNK]) for i in range(0, len(s), _CHUNK)]
     )
@@ -161,7 +168,7 @@ def onnx_parity(
         torch_near_ties=int(near_tie.sum()),
         action_mismatches=int(action_flip.sum()),
         action_mismatches_not_near_tie=int((action_flip & ~near_tie).sum()),
-        **_safety_stop_report(policy, safety_stop_m),
+        **_shield_report(policy, shield),
         single_sample_states=min(SINGLE_SAMPLE_STATES, len(s)),
         single_sample_mismatches=single,
         single_sample_max_abs_dq=single_dq,
@@ -170,7 +177,7 @@ def onnx_parity(
         max(report["max_abs_dq"], single_dq) <= limit
         and report["greedy_mismatches_not_near_tie"] == 0
         and report["action_mismatches_not_near_tie"] == 0
-        and report["safety_stop_matches"]
+        and report["shield_matches"]
         and single == 0
     )
     return report
@@ -184,20 +191,21 @@ def table_parity(
     c_exe: Path | None,
     c_skip_reason: str | None = None,
     *,
-    safety_stop_m: float,
+    shield: np.ndarray | None,
 ) -> dict[str, Any]:
     """Greedy actions of the float table vs the loaded npz vs the compiled C lookup.
 
     The C lookup takes whole millimetres, so it is compared on the states
     rounded to millimetres (plus every ``m`` in 0..MM_SWEEP_MAX mm on all seven
     sensors at once, which crosses every bin edge), against the float table
-    at ``float32(m / 1000)`` metres. The npz's actions are compared with the
-    float table's after the safety stop (``safety_stop_m`` [m] trained, the
-    file's own loaded); the C lookup and the dequantised Q-values with the raw table.
+    at ``float32(m / 1000)`` metres. The npz's and the C lookup's actions are
+    compared with the float table's under the safety shield (``shield``
+    trained, each file's own loaded); the dequantised Q-values with the raw table.
     """
     s = states.all
-    float_greedy = q_table[state_index(s, bin_edges_m)].argmax(axis=1)
-    trained_actions = apply_safety_stop(s, float_greedy, safety_stop_m)
+    q_s = q_table[state_index(s, bin_edges_m)]
+    float_greedy = q_s.argmax(axis=1)
+    trained_actions = _shielded(q_s, s, shield)
     npz_actions = policy.act_batch(s)
     dequant = policy.q_values_batch(s).argmax(axis=1)
     rows_deq = policy.q_fixed.argmax(axis=1) != q_table.argmax(axis=1)
@@ -211,15 +219,14 @@ def table_parity(
         "table_rows": len(q_table),
         "rows_all_tied": int((q_table == q_table[:, :1]).all(axis=1).sum()),
         "tie_rule": "lowest action id (np.argmax order: FORWARD, STOP, LEFT, RIGHT)",
-        **_safety_stop_report(policy, safety_stop_m),
+        **_shield_report(policy, shield),
     }
     sweep = np.repeat(np.arange(0, MM_SWEEP_MAX + 1)[:, None], NUM_SENSORS, axis=1)
     mm = np.concatenate([metres_to_mm(s), sweep])
     at_mm = cheader.mm_to_metres(mm)
-    want = q_table[state_index(at_mm, bin_edges_m)].argmax(axis=1)
+    want = _shielded(q_table[state_index(at_mm, bin_edges_m)], at_mm, shield)
     report["npz_mm_states"] = len(mm)
-    want_stopped = apply_safety_stop(at_mm, want, safety_stop_m)
-    report["npz_mm_mismatches"] = int((policy.act_batch(at_mm) != want_stopped).sum())
+    report["npz_mm_mismatches"] = int((policy.act_batch(at_mm) != want).sum())
     if c_exe is None:
         report.update(c_states=0, c_mismatches=None, c_skipped=c_skip_reason or "no C lookup")
     else:
@@ -227,7 +234,7 @@ def table_parity(
         report.update(c_states=len(mm), c_mismatches=int((c_actions != want).sum()), c_skipped=None)
     report["passed"] = (
         report["npz_mismatches"] == 0
-        and report["safety_stop_matches"]
+        and report["shield_matches"]
         and report["single_sample_mismatches"] == 0
         and report["npz_mm_mismatches"] == 0
         and report["c_mismatches"] in (0, None)

@@ -28,10 +28,16 @@ INPUT_OFFSET_M = 2.0  # [m] the synthetic graph's input offset ...
 INPUT_SCALE = 0.5  # [1/m] ... and scale: x = (ranges - 2) * 0.5
 
 
-def synthetic_metadata(**changes) -> dict:
-    """The metadata of a synthetic model (a SARSA run that never happened), with ``changes``."""
+def synthetic_metadata(shield: np.ndarray | None = None, **changes) -> dict:
+    """The metadata of a synthetic model (a SARSA run that never happened), with ``changes``;
+    ``shield`` is its safety shield table (None: no shield, all zeros)."""
     meta = make_metadata(
-        algorithm="sarsa", iterations=3, seed=1, scenario="urban", scenario_hash="0" * 64
+        algorithm="sarsa",
+        iterations=3,
+        seed=1,
+        scenario="urban",
+        scenario_hash="0" * 64,
+        shield=shield,
     )
     return {**meta, **changes}
 

@@ -6,6 +6,7 @@ the file and the problem.
 
 from __future__ import annotations
 
+import json
 import pickle
 import zipfile
 from pathlib import Path
@@ -23,15 +24,34 @@ from echodrive.deploy.model_format import (
     HEADER_FILE,
     NPZ_FILE,
     NPZ_KEYS,
+    NPZ_OPTIONAL,
     NPZ_SCHEMA,
     ONNX_FILE,
     REPORT_FILE,
+    SAFETY_STOP_KEY,
+    SHIELD_KEY,
     ExportFormat,
     edges_to_mm,
+    make_metadata,
+    orders_from_fixed,
+    shield_of,
 )
 from echodrive.deploy.policy import load_policy
-from echodrive.errors import ModelFormatError
-from echodrive.layout import sensor_layout
+from echodrive.deploy.shield import (
+    CarMotion,
+    shield_distances,
+    stop_distances,
+    unpack_orders,
+    valid_orders,
+)
+from echodrive.errors import ConfigError, ModelFormatError
+from echodrive.layout import NUM_SENSORS, Action, sensor_layout
+
+#: A geometric shield of a made-up car: every entry distinct from the default's.
+SHIELD = shield_distances(
+    CarMotion(radius_m=0.1, speed_mps=2.5, turn_rate_radps=1.5, period_s=0.1, beam_width_deg=15),
+    0.04,
+)
 
 
 def test_file_names_of_a_model_folder():
@@ -43,10 +63,117 @@ def test_file_names_of_a_model_folder():
 
 def test_the_writer_stores_exactly_the_schema(synthetic_table):
     with np.load(synthetic_table, allow_pickle=False) as data:
-        assert sorted(data.files) == sorted(NPZ_KEYS)
-        for name, member in NPZ_SCHEMA.items():
+        assert sorted(data.files) == sorted([*NPZ_KEYS, *NPZ_OPTIONAL])
+        for name, member in {**NPZ_SCHEMA, **NPZ_OPTIONAL}.items():
             kind = "U" if member.dtype == "str" else np.dtype(member.dtype).kind
             assert data[name].dtype.kind == kind and data[name].ndim == member.ndim, name
+        assert data["action_order"].dtype == np.uint8 and valid_orders(data["action_order"])
+
+
+# --- the safety shield in the metadata ----------------------------------------------
+
+
+def _meta(**kw) -> dict:
+    return make_metadata(
+        algorithm="sarsa", iterations=3, seed=1, scenario="urban", scenario_hash="0" * 64, **kw
+    )
+
+
+def test_metadata_carries_the_shield_table_exactly():
+    assert SHIELD[Action.FORWARD].min() > 0 and not SHIELD[Action.STOP].any()
+    meta = _meta(shield=SHIELD)
+    assert SAFETY_STOP_KEY not in meta
+    stored = meta[SHIELD_KEY]
+    assert isinstance(stored, list) and len(stored) == 4 and all(len(r) == 7 for r in stored)
+    assert all(isinstance(d, float) for row in stored for d in row)  # plain JSON numbers
+    back = shield_of(json.loads(json.dumps(meta)), "m.onnx")
+    assert back.dtype == np.float32 and np.array_equal(back, SHIELD)  # bit for bit
+    zeros = _meta()[SHIELD_KEY]  # no table: no shield
+    assert zeros == [[0.0] * NUM_SENSORS] * 4
+    assert not shield_of(_meta(), "m.onnx").any()
+
+
+def test_metadata_without_either_key_has_no_shield():
+    meta = {k: v for k, v in _meta(shield=SHIELD).items() if k != SHIELD_KEY}
+    table = shield_of(meta, "old.onnx")
+    assert table.dtype == np.float32 and table.shape == (4, 7) and not table.any()
+
+
+@pytest.mark.parametrize("stop_m", [0.0, 0.25, 0.123, 0.3])
+def test_legacy_safety_stop_key_reads_as_its_table(stop_m):
+    meta = {k: v for k, v in _meta().items() if k != SHIELD_KEY}
+    meta[SAFETY_STOP_KEY] = stop_m
+    table = shield_of(meta, "old.npz")
+    assert table.dtype == np.float32 and np.array_equal(table, stop_distances(stop_m))
+    if stop_m:
+        # the older rule: every moving action needs stop_m on the sensors within 60 deg
+        assert table[:, [1, 2, 3, 4, 5]][[0, 2, 3]].min() == np.float32(stop_m)
+        assert not table[:, [0, 6]].any() and not table[Action.STOP].any()
+
+
+def test_the_shield_key_wins_over_the_legacy_key():
+    meta = {**_meta(shield=SHIELD), SAFETY_STOP_KEY: 0.25}
+    assert np.array_equal(shield_of(meta, "m.npz"), SHIELD)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        np.zeros((4, 6), np.float32),
+        np.full((4, 7), -0.1, np.float32),
+        np.where(np.arange(4)[:, None] == Action.STOP, 0.1, SHIELD),  # STOP blocked
+        np.full((4, 7), np.nan),
+        np.full((4, 7), 4.0),  # beyond the sensor's range: never allowed
+    ],
+)
+def test_bad_shield_is_refused_by_the_writer(bad):
+    with pytest.raises(ConfigError, match="shield"):
+        _meta(shield=bad)
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        (SHIELD_KEY, [[0.1] * 7] * 4),  # STOP's row must be zeros
+        (SHIELD_KEY, [[0.0] * 7] * 3),
+        (SHIELD_KEY, "0.25"),
+        (SHIELD_KEY, [[0.0] * 7, [0.0] * 7, [-0.2] * 7, [0.0] * 7]),
+        (SAFETY_STOP_KEY, -1.0),
+        (SAFETY_STOP_KEY, True),
+        (SAFETY_STOP_KEY, "0.25"),
+        (SAFETY_STOP_KEY, 4.0),
+    ],
+)
+def test_bad_shield_in_a_model_file_is_refused_naming_the_field(
+    tmp_path, weights, synthetic_q_table, key, value
+):
+    meta = {k: v for k, v in synthetic_metadata().items() if k != SHIELD_KEY}
+    meta[key] = value
+    onnx_file = write_synthetic_onnx(tmp_path / "bad.onnx", weights, metadata=meta)
+    npz_file = write_synthetic_table(tmp_path / "bad.npz", synthetic_q_table, meta)
+    for path in (onnx_file, npz_file):
+        with pytest.raises(ModelFormatError, match=rf"{path.name}: metadata field '{key}'"):
+            load_policy(path)
+
+
+def test_model_files_carry_and_load_their_shield(tmp_path, weights, synthetic_q_table):
+    meta = synthetic_metadata(shield=SHIELD)
+    onnx_file = write_synthetic_onnx(tmp_path / "s.onnx", weights, metadata=meta)
+    npz_file = write_synthetic_table(tmp_path / "s.npz", synthetic_q_table, meta)
+    for path in (onnx_file, npz_file):
+        with load_policy(path) as policy:
+            assert policy.shield.dtype == np.float32 and np.array_equal(policy.shield, SHIELD)
+            assert policy.metadata[SHIELD_KEY] == SHIELD.tolist()
+
+
+def test_model_files_with_the_legacy_key_load_its_table(tmp_path, weights, synthetic_q_table):
+    meta = {k: v for k, v in synthetic_metadata().items() if k != SHIELD_KEY}
+    meta[SAFETY_STOP_KEY] = 0.25
+    onnx_file = write_synthetic_onnx(tmp_path / "old.onnx", weights, metadata=meta)
+    npz_file = write_synthetic_table(tmp_path / "old.npz", synthetic_q_table, meta)
+    for path in (onnx_file, npz_file):
+        with load_policy(path) as policy:
+            assert np.array_equal(policy.shield, stop_distances(0.25))
 
 
 @pytest.mark.parametrize(
@@ -128,6 +255,69 @@ def _rewrite_npz(src: Path, dst: Path, **members) -> Path:
     return dst
 
 
+def data_of(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path) as data:
+        return {k: data[k] for k in data.files}
+
+
+def _without_action_order(src: Path, dst: Path) -> Path:
+    with np.load(src) as data:
+        np.savez(dst, **{k: data[k] for k in data.files if k != "action_order"})
+    return dst
+
+
+def test_npz_without_action_order_still_loads(tmp_path, synthetic_table, synthetic_q_table):
+    """An older file: orders derived from its own greedy action, then falling q_fixed."""
+    old = _without_action_order(synthetic_table, tmp_path / "old.npz")
+    with np.load(old) as data:
+        assert "action_order" not in data.files
+        q_fixed, greedy = data["q_fixed"], data["greedy_action"]
+    with load_policy(old) as policy:
+        orders = policy.action_order
+        assert orders.dtype == np.int64 and orders.shape == (len(greedy), len(Action))
+        assert np.array_equal(orders[:, 0], greedy)  # the file's greedy action leads ...
+        assert (np.sort(orders, axis=1) == np.arange(4)).all()
+        rest = np.take_along_axis(q_fixed.astype(np.int64), orders[:, 1:], axis=1)
+        assert (np.diff(rest, axis=1) <= 0).all()  # ... the others by falling q_fixed,
+        ties = np.diff(rest, axis=1) == 0
+        assert (np.diff(orders[:, 1:], axis=1)[ties] > 0).all()  # the lowest id first on ties
+        assert np.array_equal(orders, unpack_orders(orders_from_fixed(data_of(old))))
+    assert np.array_equal(greedy, synthetic_q_table.argmax(axis=1))
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda o, g: o.astype(np.uint16), "is uint16"),
+        (lambda o, g: o.astype(np.int8), "is int8"),
+        (lambda o, g: o[:-1], r"expected uint8 \(16384,\)"),
+        (lambda o, g: o.reshape(-1, 4), r"expected uint8 \(16384,\)"),
+        (lambda o, g: _with(o, 5, g[5] * 0b01010101), "one twice"),  # g, g, g, g
+        (lambda o, g: _with(o, 9, _swap(o[9])), "does not start with 'greedy_action'"),
+    ],
+)
+def test_npz_with_bad_action_order(tmp_path, synthetic_table, make, message):
+    members = data_of(synthetic_table)
+    value = make(members["action_order"], members["greedy_action"])
+    path = _rewrite_npz(synthetic_table, tmp_path / "bad.npz", action_order=value)
+    with pytest.raises(ModelFormatError, match=rf"bad\.npz: field 'action_order' .*{message}"):
+        load_policy(path)
+
+
+def _with(packed: np.ndarray, i: int, byte: int) -> np.ndarray:
+    out = packed.copy()
+    out[i] = byte
+    return out
+
+
+def _swap(byte: np.uint8) -> int:
+    """An order with its best and second action swapped: still a permutation."""
+    b = int(byte)
+    out = (b & 0xF0) | ((b & 3) << 2) | ((b >> 2) & 3)
+    assert valid_orders(np.array([out], np.uint8)) and out & 3 != b & 3
+    return out
+
+
 def test_npz_with_object_array(tmp_path, synthetic_table):
     path = _rewrite_npz(
         synthetic_table, tmp_path / "obj.npz", greedy_action=np.array([{"a": 1}], dtype=object)
@@ -187,6 +377,7 @@ def test_npz_missing_member(tmp_path, synthetic_table):
         "q_scale",
         "greedy_action",
     }
+    assert set(NPZ_OPTIONAL) == {"action_order"}  # optional: older files lack it
 
 
 def test_npz_name_without_zip_content(tmp_path):

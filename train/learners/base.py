@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from echodrive.layout import Action
+from echodrive.deploy.shield import CarMotion, shield_distances, stop_distances
 from echodrive.train.learners import learner_spec
 
 if TYPE_CHECKING:
@@ -34,6 +34,8 @@ class Transition:
     whose episode ended), ``next_actions`` the action the behaviour policy
     takes there: SARSA's ``a'``. ``terminated`` rows (crashes) do not
     bootstrap; truncated rows (step limit) do, since the limit is not a crash.
+    ``next_allowed`` are the actions the safety shield allows in the next
+    state (Q-learning's max runs over them); None: all four.
     """
 
     features: np.ndarray
@@ -42,6 +44,7 @@ class Transition:
     next_features: np.ndarray
     next_actions: np.ndarray  # (N,) int64
     terminated: np.ndarray  # (N,) bool
+    next_allowed: np.ndarray | None = None  # (N, 4) bool
 
 
 class Learner(Protocol):
@@ -56,7 +59,10 @@ class Learner(Protocol):
 
     def features(self, obs: np.ndarray) -> np.ndarray: ...
 
-    def greedy(self, features: np.ndarray) -> np.ndarray: ...
+    def greedy(self, features: np.ndarray, allowed: np.ndarray | None = None) -> np.ndarray:
+        """Actions ``(N,)`` of highest Q among ``allowed`` ``(N, 4)`` (None: all), ties to the
+        lowest id."""
+        ...
 
     def update(self, t: Transition) -> float | None: ...
 
@@ -82,27 +88,39 @@ class Learner(Protocol):
 
     @classmethod
     def greedy_policy(cls, model: TrainedModel) -> Callable[[np.ndarray], np.ndarray]:
-        """Ranges ``(N, 7)`` [m] -> greedy actions ``(N,)`` after the model's safety stop, as
-        the car would act."""
+        """Ranges ``(N, 7)`` [m] -> the model's greedy actions ``(N,)`` among those its safety
+        shield allows, as the car would act."""
         ...
 
 
-def run_safety_stop_m(config: dict[str, Any]) -> float:
-    """The safety stop [m] a run was trained with: its hyperparameter, 0 if its config predates it."""
+def shield_for(hp: Any, scenario: str) -> np.ndarray:
+    """The safety shield ``(4, 7)`` [m] of hyperparameters ``hp`` on ``scenario``'s car.
+
+    The geometric table of the car's body, speed, turn rate, control period
+    and sensor cones when ``hp.shield_margin_m`` is set (with the blind gaps
+    checked for the scenario's walkers if ``hp.shield_blind_gaps``), else the
+    older single-distance stop (``hp.safety_stop_m``; 0: no shield, all zeros).
+    """
+    from echodrive.sim import get_scenario
+
+    if hp.shield_margin_m is None:
+        return stop_distances(hp.safety_stop_m)
+    cfg = get_scenario(scenario)
+    motion = CarMotion(
+        radius_m=cfg.ego_radius_m,
+        speed_mps=cfg.ego_speed_mps,
+        turn_rate_radps=cfg.turn_rate_radps,
+        period_s=cfg.control_period_s,
+        beam_width_deg=cfg.beam_width_deg,
+        rays_per_sensor=cfg.rays_per_sensor,
+        obstacle_radius_m=cfg.orange_radius_m if hp.shield_blind_gaps else None,
+    )
+    return shield_distances(motion, hp.shield_margin_m)
+
+
+def run_shield(config: dict[str, Any]) -> np.ndarray:
+    """The safety shield ``(4, 7)`` [m] a run was trained with (from its ``config.json``)."""
     hp = learner_spec(config["algo"]).hyperparameters_from_json(
         config["hyperparameters"], "config.json"
     )
-    return hp.safety_stop_m
-
-
-def epsilon_greedy(
-    greedy_actions: np.ndarray, epsilon: float, rng: np.random.Generator
-) -> np.ndarray:
-    """Replace each greedy action by a uniformly random one with probability ``epsilon``."""
-    actions = np.asarray(greedy_actions, dtype=np.int64).copy()
-    if epsilon > 0.0:
-        explore = rng.random(actions.shape[0]) < epsilon
-        n = int(explore.sum())
-        if n:
-            actions[explore] = rng.integers(0, len(Action), size=n)
-    return actions
+    return shield_for(hp, config["scenario"])

@@ -29,12 +29,12 @@ import torch
 import torch.nn.functional as F
 
 from echodrive.atomic import atomic_write_bytes
-from echodrive.deploy.safety_stop import apply_safety_stop
+from echodrive.deploy.shield import allowed_actions, shielded_greedy
 from echodrive.errors import ModelFormatError
 from echodrive.layout import NUM_SENSORS, Action
 from echodrive.train.config import MlpHyperparameters
 from echodrive.train.learners import LearnerSpec, learner_spec
-from echodrive.train.learners.base import Transition, run_safety_stop_m
+from echodrive.train.learners.base import Transition, run_shield
 from echodrive.train.learners.networks import QNetwork
 
 if TYPE_CHECKING:
@@ -198,14 +198,15 @@ class MlpSarsaLearner:
     def features(self, obs: np.ndarray) -> np.ndarray:
         return np.asarray(obs, dtype=np.float32)
 
-    def greedy(self, obs: np.ndarray) -> np.ndarray:
-        """Greedy actions of the online network (ties to the lowest action id).
+    def greedy(self, obs: np.ndarray, allowed: np.ndarray | None = None) -> np.ndarray:
+        """Greedy actions of the online network among ``allowed`` (ties to the lowest id).
 
         Acting runs on every vector step, so it uses numpy views of the live
         parameters (Adam updates them in place) instead of a torch call,
         whose fixed overhead was most of the per-step cost at these sizes.
         """
-        return _numpy_q(self._views, obs).argmax(axis=1)
+        q = _numpy_q(self._views, obs)
+        return q.argmax(axis=1) if allowed is None else shielded_greedy(q, allowed)
 
     def td_targets(self, batch: Transition) -> torch.Tensor:
         """SARSA targets ``r + gamma * Q_target(s', a')`` (no bootstrap after a crash)."""
@@ -319,17 +320,19 @@ class MlpSarsaLearner:
 
         return TrainedModel(
             q_network=build_q_network(ckpt.path, ckpt.payload),
-            safety_stop_m=run_safety_stop_m(config),
+            shield=run_shield(config),
         )
 
     @classmethod
     def greedy_policy(cls, model: TrainedModel) -> Callable[[np.ndarray], np.ndarray]:
-        """The network's argmax (ties to the lowest action id), then the safety stop."""
-        net, stop_m = model.q_network, model.safety_stop_m
+        """The network's best action among those the shield allows (ties to the lowest id)."""
+        net, shield = model.q_network, model.shield
 
         def act(obs: np.ndarray) -> np.ndarray:
             with torch.inference_mode():
-                greedy = net(torch.from_numpy(np.asarray(obs, np.float32))).argmax(1).numpy()
-            return apply_safety_stop(obs, greedy, stop_m)
+                q = net(torch.from_numpy(np.asarray(obs, np.float32))).numpy()
+            if shield is None:
+                return q.argmax(axis=1)
+            return shielded_greedy(q, allowed_actions(obs, shield))
 
         return act

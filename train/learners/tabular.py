@@ -31,12 +31,12 @@ import numpy as np
 
 from echodrive.atomic import atomic_write_bytes
 from echodrive.deploy.discretize import num_states, state_index, validate_edges
-from echodrive.deploy.safety_stop import apply_safety_stop
+from echodrive.deploy.shield import allowed_actions, shielded_greedy
 from echodrive.errors import ConfigError, ModelFormatError
 from echodrive.layout import Action
 from echodrive.train.config import TabularHyperparameters
 from echodrive.train.learners import LearnerSpec, learner_spec
-from echodrive.train.learners.base import Transition, run_safety_stop_m
+from echodrive.train.learners.base import Transition, run_shield
 
 if TYPE_CHECKING:
     from echodrive.train.checkpoint import Checkpoint, TrainedModel
@@ -49,12 +49,15 @@ _STRING_FIELDS = ("format", "algo", "scenario", "scenario_hash", "state_json")
 def td_targets(
     q_table: np.ndarray, t: Transition, discount: float, *, on_policy: bool
 ) -> np.ndarray:
-    """TD targets of a batch: SARSA's ``Q(s', a')`` or Q-learning's ``max_a Q(s', a)``."""
+    """TD targets of a batch: SARSA's ``Q(s', a')`` or Q-learning's ``max_a Q(s', a)`` over the
+    actions the shield allows in s'."""
     q_next = q_table[t.next_features]
     if on_policy:
         bootstrap = q_next[np.arange(len(t.next_actions)), t.next_actions]
-    else:
+    elif t.next_allowed is None:
         bootstrap = q_next.max(axis=1)
+    else:
+        bootstrap = np.where(t.next_allowed, q_next, -np.inf).max(axis=1)  # STOP: always allowed
     return t.rewards + discount * np.where(t.terminated, 0.0, bootstrap)
 
 
@@ -100,9 +103,11 @@ class TabularLearner:
         """State index of each row of ranges ``(N, 7)`` [m]."""
         return state_index(obs, self.bin_edges)
 
-    def greedy(self, states: np.ndarray) -> np.ndarray:
-        """Greedy actions; ties go to the lowest action id (``np.argmax``), as on the car."""
-        return self.q_table[states].argmax(axis=1)
+    def greedy(self, states: np.ndarray, allowed: np.ndarray | None = None) -> np.ndarray:
+        """Greedy actions among ``allowed``; ties go to the lowest action id, as on the car."""
+        if allowed is None:
+            return self.q_table[states].argmax(axis=1)
+        return shielded_greedy(self.q_table[states], allowed)
 
     def update(self, t: Transition) -> float | None:
         """One merged TD step for the whole batch; tabular learners report no loss."""
@@ -173,17 +178,18 @@ class TabularLearner:
         if not np.array_equal(bin_edges, np.asarray(config["bin_edges"], dtype=np.float32)):
             raise ModelFormatError(f"{ckpt.path}: bin_edges differ from config.json")
         q_table = check_q_table(ckpt.path, ckpt.payload["q_table"], bin_edges)
-        return TrainedModel(
-            q_table=q_table, bin_edges=bin_edges, safety_stop_m=run_safety_stop_m(config)
-        )
+        return TrainedModel(q_table=q_table, bin_edges=bin_edges, shield=run_shield(config))
 
     @classmethod
     def greedy_policy(cls, model: TrainedModel) -> Callable[[np.ndarray], np.ndarray]:
-        """Look up each reading's state (ties to the lowest action id), then the safety stop,
-        as on the car."""
-        table, edges, stop_m = model.q_table, model.bin_edges, model.safety_stop_m
+        """Look up each reading's state and take its best action among those the shield
+        allows (ties to the lowest action id), as on the car."""
+        table, edges, shield = model.q_table, model.bin_edges, model.shield
 
         def act(obs: np.ndarray) -> np.ndarray:
-            return apply_safety_stop(obs, table[state_index(obs, edges)].argmax(axis=1), stop_m)
+            q = table[state_index(obs, edges)]
+            if shield is None:
+                return q.argmax(axis=1)
+            return shielded_greedy(q, allowed_actions(obs, shield))
 
         return act
