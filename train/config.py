@@ -85,10 +85,10 @@ class RewardShaping:
     near_m: float = 0.0  # [m]
     near_per_m: float = 0.0  # [reward / m]
     #: A cost for standing still too long: ``stall_cost`` is added each time the
-    #: car completes ``stall_steps`` consecutive STOP steps (chosen or forced by
-    #: the safety stop), so a car that waits for a gap pays nothing, and one that
-    #: has parked itself where it can never move again pays a crash's worth
-    #: every ``stall_steps``. 0 steps: off.
+    #: car completes ``stall_steps`` consecutive STOP steps (chosen, or the only
+    #: action the safety shield allows), so a car that waits briefly for a gap
+    #: pays nothing, and one parked where it can never move again pays it every
+    #: ``stall_steps``. 0 steps: off.
     stall_steps: int = 0  # [steps]
     stall_cost: float = 0.0  # [reward]
 
@@ -287,7 +287,7 @@ class MlpHyperparameters:
 
 
 #: Preset name -> hyperparameters. The tabular learners use Algorithm 1's
-#: values under both presets; ``paper`` drops the reward shaping and the safety stop.
+#: values under both presets; ``paper`` drops the reward shaping and the safety shield.
 TABULAR_PRESETS: dict[str, TabularHyperparameters] = {
     "default": TabularHyperparameters(),
     "paper": TabularHyperparameters(reward=PAPER_REWARD, shield_margin_m=None),
