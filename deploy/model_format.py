@@ -31,7 +31,13 @@ from typing import Any
 import numpy as np
 
 from echodrive.deploy.discretize import num_states, validate_edges
-from echodrive.deploy.shield import NUM_ACTIONS, check_distances, stop_distances, valid_orders
+from echodrive.deploy.shield import (
+    NUM_ACTIONS,
+    check_distances,
+    pack_orders,
+    stop_distances,
+    valid_orders,
+)
 from echodrive.errors import ConfigError, ModelFormatError
 from echodrive.layout import NUM_SENSORS, RANGE_MAX_M, Action, sensor_layout
 
@@ -340,11 +346,7 @@ def orders_from_fixed(a: dict[str, np.ndarray]) -> np.ndarray:
     q = a["q_fixed"].astype(np.int64)
     rows = np.arange(q.shape[0])
     q[rows, a["greedy_action"].astype(np.int64)] = Q_FIXED_MAX + 1  # the greedy action leads
-    order = np.argsort(-q, axis=1, kind="stable")
-    packed = np.zeros(q.shape[0], dtype=np.int64)
-    for k in range(NUM_ACTIONS):
-        packed |= order[:, k] << (2 * k)
-    return packed.astype(np.uint8)
+    return pack_orders(q)
 
 
 def check_npz_members(path: str | Path, a: dict[str, np.ndarray]) -> None:
