@@ -128,6 +128,7 @@ class EpisodeOutcomes:
     steps: np.ndarray
     distance_m: np.ndarray  # [m] odometer
     progress_m: np.ndarray  # [m] along the lanes' direction (``sim/progress.py``)
+    stalled: np.ndarray  # bool: ended by ``stall_steps`` without ``stall_m`` of progress
 
     @property
     def crash_rate(self) -> float:
@@ -153,11 +154,14 @@ def run_episodes(
     max_steps: int | None = None,
     stop_at_m: float | None = None,
     stop_at_progress_m: float | None = None,
+    stall_steps: int | None = None,
+    stall_m: float = 1.0,
 ) -> EpisodeOutcomes:
     """One episode per seed until it crashes, reaches ``max_steps``, drives ``stop_at_m``
-    [m] on the odometer or makes ``stop_at_progress_m`` [m] of progress.
+    [m] on the odometer, makes ``stop_at_progress_m`` [m] of progress or stalls: makes
+    less than ``stall_m`` [m] of progress over the last ``stall_steps`` steps.
 
-    An episode stopped at either cap records the collision of that step
+    An episode stopped at a cap or a stall records the collision of that step
     (usually none), its steps, its distance and its progress.
     """
     seeds = np.asarray(list(seeds), dtype=np.int64)
@@ -166,19 +170,32 @@ def run_episodes(
     steps = np.zeros(n, dtype=np.int64)
     dist = np.zeros(n)
     progress = np.zeros(n)
+    stalled = np.zeros(n, dtype=bool)
     running = np.ones(n, dtype=bool)
+    # Every running row has made t steps since its reset; progress_ago[t % stall_steps] holds
+    # each row's progress stall_steps steps before step t.
+    progress_ago = np.zeros((stall_steps or 0, n))
+    t = 0
     with Rollout(policy, n, scenario, seed=seeds.tolist(), max_steps=max_steps) as rollout:
         while running.any():
             step = rollout.step()
+            t += 1
             ended = step.done
             if stop_at_m is not None:
                 ended = ended | (step.info["distance_m"] >= stop_at_m)
             if stop_at_progress_m is not None:
                 ended = ended | (step.info["episode_progress_m"] >= stop_at_progress_m)
+            if stall_steps:
+                now = step.info["episode_progress_m"]
+                slot = progress_ago[t % stall_steps]
+                stall = ~ended & (t >= stall_steps) & (now - slot < stall_m)
+                stalled |= stall & running
+                ended = ended | stall
+                slot[:] = now
             rows = ended & running
             collision[rows] = step.info["collision"][rows]
             steps[rows] = step.info["step"][rows]
             dist[rows] = step.info["distance_m"][rows]
             progress[rows] = step.info["episode_progress_m"][rows]
             running &= ~rows
-    return EpisodeOutcomes(seeds, collision, steps, dist, progress)
+    return EpisodeOutcomes(seeds, collision, steps, dist, progress, stalled)

@@ -47,6 +47,7 @@ def headline(entry: dict[str, Any]) -> dict[str, float | None]:
         "collision_free_progress_km_median": fd.get("progress_km_median"),
         "collision_free_odometer_km_median": fd.get("odometer_km_median"),
         "collisions_per_progress_km": fd.get("collisions_per_progress_km"),
+        "progress_km_per_incident": fd.get("progress_km_per_incident"),
         "sensor_collision_free_progress_km_median": entry.get("eval_sensor", {})
         .get("free_drive", {})
         .get("progress_km_median"),
@@ -103,7 +104,7 @@ def tables(result: dict[str, Any]) -> str:
         "Table 3 (17,500 training iterations; greedy evaluation on held-out seeds; "
         "continuing drives to the first collision)",
         f"{'':<11} | {'paper':>7} | {'episode':>7} {'frame':>7} {'progr.':>7} | "
-        f"{'eval F1':>7} {'progr.':>7} | {'free km':>8} {'odo km':>8} {'coll/km':>8}",
+        f"{'eval F1':>7} {'progr.':>7} | {'free km':>8} {'odo km':>8} {'coll/km':>8} {'km/inc':>7}",
     ]
     for name, entry in rows.items():
         paper = TABLE3.get(name)
@@ -115,6 +116,7 @@ def tables(result: dict[str, Any]) -> str:
             f" | {_num(entry['eval']['f1'], 7)} {_num(h['eval_f1_progress'], 7)} | "
             f"{_num(fd.get('progress_km_median'), 8, 3)} {_num(fd.get('odometer_km_median'), 8, 3)}"
             f" {_num(fd.get('collisions_per_progress_km'), 8, 3)}"
+            f" {_num(fd.get('progress_km_per_incident'), 7, 3)}"
         )
     sensor_rows = {n: e["eval_sensor"] for n, e in rows.items() if "eval_sensor" in e}
     for name, ev in sensor_rows.items():
@@ -123,11 +125,13 @@ def tables(result: dict[str, Any]) -> str:
             f"{(name + ' *'):<11} | {'':>7} | {'':>7} {'':>7} {'':>7} | {_num(ev['f1'], 7)} "
             f"{_num(ev['progress']['f1'], 7)} | {_num(fd.get('progress_km_median'), 8, 3)} "
             f"{_num(fd.get('odometer_km_median'), 8, 3)} "
-            f"{_num(fd.get('collisions_per_progress_km'), 8, 3)}"
+            f"{_num(fd.get('collisions_per_progress_km'), 8, 3)} "
+            f"{_num(fd.get('progress_km_per_incident'), 7, 3)}"
         )
     lines.append(
         "free km: median collision-free progress [km] (up to 20 km); odo km: the odometer of "
-        "the same drives; coll/km: collisions per km of progress"
+        "the same drives; coll/km: collisions per km of progress; km/inc: km of progress per "
+        "collision or stall (5 minutes without 1 m of progress)"
         + (f"; * evaluated in {result['sensor_scenario']}" if sensor_rows else "")
     )
     spreads = result.get("spread")

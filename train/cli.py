@@ -257,5 +257,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         )
         if free["collisions_per_progress_km"] is not None:
             line += f", {free['collisions_per_progress_km']:.3f} collisions per km of progress"
+        line += f", {free['stalls']} stalls"
+        if free["progress_km_per_incident"] is not None:
+            line += f", {free['progress_km_per_incident']:.2f} km per collision or stall"
     print(line)
     return 0

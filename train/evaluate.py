@@ -8,11 +8,14 @@ seeds row ``i`` with ``seeds[i]``, and the sim guarantees equal trajectories):
    iteration: the paper's TP/FP/FN and the progress reading's TP/FP/FN/NP
    (``metrics.py``; the HIL device emulator replays the same seeds);
 2. a continuing drive until the first collision, ``FREE_DRIVE_CAP_M`` (20 km)
-   of progress or ``FREE_DRIVE_MAX_STEPS``. Its progress is the
+   of progress, ``FREE_DRIVE_MAX_STEPS`` or a stall (less than
+   ``FREE_DRIVE_STALL_M`` of progress over the last ``FREE_DRIVE_STALL_STEPS``:
+   the car has parked for good, or circles). Its progress is the
    "collision-free progress" (median over seeds), its odometer is reported
    beside it, and collisions per km of progress are the drives' collisions
    over their summed progress: each drive ends at its first collision, so
-   that is the collision rate per km of progress driven.
+   that is the collision rate per km of progress driven. Km per incident
+   counts stalls as well: summed progress over collisions plus stalls.
 
 Progress is the distance along the lanes in their direction
 (``sim/progress.py``): about 0 for a car that parks or circles, negative
@@ -40,6 +43,10 @@ FREE_DRIVE_CAP_M = 20_000.0  # [m] of progress: collision-free drives stop here
 #: step); the cap allows twice that, so a drive making at least half of
 #: FORWARD's progress (the progress reading's bar) can reach 20 km.
 FREE_DRIVE_MAX_STEPS = 144_000  # [steps], 4 h of simulated driving
+#: A free drive with less than this progress over the last FREE_DRIVE_STALL_STEPS
+#: (5 simulated minutes: far longer than any wait for traffic) ends as a stall.
+FREE_DRIVE_STALL_M = 1.0  # [m]
+FREE_DRIVE_STALL_STEPS = 3_000  # [steps]
 DEFAULT_SEEDS = "10000-10019"
 BASELINES: tuple[str, ...] = ("rule", "random", "forward", "stop")
 
@@ -189,7 +196,7 @@ def evaluate_policy(
 
 
 def free_drive_summary(policy: GreedyPolicy, seeds: list[int], scenario: str) -> dict[str, Any]:
-    """Continuing drives to the first collision, 20 km of progress or the step cap."""
+    """Continuing drives to the first collision, 20 km of progress, a stall or the step cap."""
     from echodrive.sim.rollout import run_episodes
 
     drive = run_episodes(
@@ -198,14 +205,18 @@ def free_drive_summary(policy: GreedyPolicy, seeds: list[int], scenario: str) ->
         scenario,
         max_steps=FREE_DRIVE_MAX_STEPS,
         stop_at_progress_m=FREE_DRIVE_CAP_M,
+        stall_steps=FREE_DRIVE_STALL_STEPS,
+        stall_m=FREE_DRIVE_STALL_M,
     )
     collisions = int(np.count_nonzero(drive.collision))
+    stalls = int(np.count_nonzero(drive.stalled))
     progress_km = _km(drive.progress_m.sum())
     odometer_km = _km(drive.distance_m.sum())
     ended = [
-        Collision(c).kind or ("20km" if p >= FREE_DRIVE_CAP_M else "step_cap")
-        for c, p in zip(drive.collision, drive.progress_m, strict=True)
+        Collision(c).kind or ("20km" if p >= FREE_DRIVE_CAP_M else "stall" if s else "step_cap")
+        for c, p, s in zip(drive.collision, drive.progress_m, drive.stalled, strict=True)
     ]
+    incidents = collisions + stalls
     return {
         "progress_km_median": _km(np.median(drive.progress_m)),
         "odometer_km_median": _km(np.median(drive.distance_m)),
@@ -215,6 +226,11 @@ def free_drive_summary(policy: GreedyPolicy, seeds: list[int], scenario: str) ->
         # None when the drives made no forward progress at all (a parked car).
         "collisions_per_progress_km": collisions / progress_km if progress_km > 0 else None,
         "collisions_per_odometer_km": collisions / odometer_km if odometer_km > 0 else None,
+        "stalls": stalls,
+        # None when no drive ended in a collision or a stall.
+        "progress_km_per_incident": progress_km / incidents if incidents else None,
+        "stall_steps": FREE_DRIVE_STALL_STEPS,
+        "stall_m": FREE_DRIVE_STALL_M,
         "cap_progress_km": FREE_DRIVE_CAP_M / 1000.0,
         "max_steps": FREE_DRIVE_MAX_STEPS,
         "drives": [

@@ -189,6 +189,27 @@ def test_rollout_records_each_episodes_progress():
     assert first.progress_m == out.progress_m[first.env]
 
 
+def test_run_episodes_ends_a_drive_that_stalls():
+    # Parked: less than 1 m of progress over 50 steps ends the drive.
+    out = run_episodes(make_policy("stop"), [1, 2], "empty-roads", stall_steps=50, stall_m=1.0)
+    assert out.stalled.all() and (out.steps == 50).all() and (out.collision == 0).all()
+    # Driving along the lane makes 0.28 m a step: it never stalls, and stops at its cap.
+    fwd = run_episodes(make_policy("forward"), [5], "empty-roads", stop_at_progress_m=20.0,
+                       stall_steps=50, stall_m=1.0)  # fmt: skip
+    assert not fwd.stalled[0] and (fwd.progress_m[0] >= 20.0 or fwd.collision[0] != 0)
+    # The window slides: 60 steps of FORWARD (0.278 m each), then STOP. At step t > 60 the
+    # last 50 steps hold 110 - t steps of FORWARD, under 1 m from t = 107 on.
+    n = {"t": 0}
+
+    def drive_then_park(obs):
+        n["t"] += 1
+        return np.full(len(obs), Action.FORWARD if n["t"] <= 60 else Action.STOP)
+
+    late = run_episodes(drive_then_park, [5], "empty-roads", stall_steps=50, stall_m=1.0)
+    assert late.stalled[0] and late.collision[0] == 0
+    assert late.steps[0] == 107
+
+
 def test_run_episodes_stops_at_a_progress_cap():
     out = run_episodes(make_policy("stop"), [1], "empty-roads", stop_at_progress_m=0.0)
     assert out.steps[0] == 1  # zero progress reaches a cap of 0 m on the first step

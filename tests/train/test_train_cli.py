@@ -101,6 +101,24 @@ def test_evaluate_baseline_with_free_drive_matches_single_env_episodes():
     assert {d["ended"] for d in free["drives"]} <= {"obstacle", "border"}
     assert free["collisions"] == 4
     assert free["collisions_per_progress_km"] == pytest.approx(4 / free["progress_km"])
+    assert free["stalls"] == 0
+    assert free["progress_km_per_incident"] == pytest.approx(free["progress_km"] / 4)
+
+
+def test_a_parked_car_s_free_drives_end_as_stalls():
+    from echodrive.train.evaluate import FREE_DRIVE_STALL_STEPS
+
+    proc = run_cli("evaluate", "--policy", "stop", "--seeds", "10000-10002", "--json")
+    assert proc.returncode == 0, proc.stderr
+    free = json.loads(proc.stdout)["free_drive"]
+    assert [d["ended"] for d in free["drives"]] == ["stall"] * 3
+    assert [d["steps"] for d in free["drives"]] == [FREE_DRIVE_STALL_STEPS] * 3
+    assert free["stalls"] == 3 and free["collisions"] == 0
+    assert free["progress_km_per_incident"] == 0.0
+    assert (
+        "3 stalls, 0.00 km per collision or stall"
+        in run_cli("evaluate", "--policy", "stop", "--seeds", "10000-10002").stdout
+    )
 
 
 @pytest.mark.parametrize(
