@@ -18,6 +18,20 @@ is each vehicle's desired speed):
   other on its left goes first (priority to the right; the lower index if
   that does not decide), in a longer cycle the lowest index goes. It then
   ignores the vehicle it waited for, this step.
+- Passing a standing car: once the ego car has stood still for
+  ``pass_after_s``, vehicles check it against a path half-width of their own
+  radius plus ``pass_clearance_m`` instead of ``path_half_width_m``, as
+  traffic passes a parked car: a vehicle that stopped for a car waiting
+  beside its lane (often waiting for that vehicle) drives on past it, and one
+  behind a car standing in its lane still waits. The backstop still keeps it
+  off the car.
+- Backing off: a vehicle that has waited ``BACK_OFF_AFTER_S`` for a standing
+  car (standing since ``pass_after_s``) closer than ``BACK_OFF_ROOM_M``
+  bumper to bumper backs up along its route at ``BACK_OFF_MPS`` until it has
+  that room, unless the backstop stops it (nothing behind is ever touched).
+  A car that cut in just in front of a vehicle would otherwise be boxed in
+  for good: its shield lets no move past a body 0.1-0.3 m off its front
+  sensors, and the vehicle can neither pass nor brake any further.
 - :func:`idm_acceleration`: the IDM's acceleration for a gap and approach rate.
 - :func:`backstop`: a vehicle never moves into overlap with anything (the car,
   a vehicle, a walker): a move that would overlap, and close the distance,
@@ -45,6 +59,8 @@ from echodrive.sim.params import (
     P_IDM_T,
     P_LOOKAHEAD,
     P_MERGE_GAP,
+    P_PASS_AFTER,
+    P_PASS_HW,
     P_PATH_HW,
     P_VEH_R,
     P_VEH_STEP_MAX,
@@ -56,6 +72,9 @@ from echodrive.sim.traffic import route_pose
 LEAD_NONE, LEAD_EGO, LEAD_WALKER = -1, -2, -3
 BACKSTOP_MARGIN_M = 0.05  # [m] the backstop keeps discs this far apart
 STOPPED_MPS = 0.05  # [m/s] slower than this counts as standing (vehicle_wait)
+BACK_OFF_AFTER_S = 3.0  # [s] a vehicle waits this long for a standing car before backing off
+BACK_OFF_ROOM_M = 1.0  # [m] bumper to bumper: it backs off until it has this much room
+BACK_OFF_MPS = 0.5  # [m/s] how fast it backs up
 
 
 @numba.njit(_nrt=False, cache=True, inline="always")
@@ -82,11 +101,12 @@ def _ahead(px, py, reach, r, s, length, limit, rpts, rcum, rstart, lorigin, lsha
 
 
 @numba.njit(_nrt=False, cache=True, inline="always")
-def _in_path(px, py, pr, x, y, hx, hy, rem, r, s, length, P, rpts, rcum, rstart, lorigin, lshape,
-             rcseg):  # fmt: skip
+def _in_path(px, py, pr, hw, x, y, hx, hy, rem, r, s, length, P, rpts, rcum, rstart, lorigin,
+             lshape, rcseg):  # fmt: skip
     """``(u, tx, ty)`` of a disc (px, py, pr) for the vehicle at (x, y), heading (hx, hy), at
-    arc length s of route r with ``rem`` metres of its segment left; u = inf if not in path."""
-    reach = P[P_PATH_HW] + pr
+    arc length s of route r with ``rem`` metres of its segment left; u = inf if not within
+    ``hw`` [m] (the path half-width) of the route ahead."""
+    reach = hw + pr
     limit = P[P_LOOKAHEAD] + P[P_VEH_R] + pr
     dx, dy = px - x, py - y
     far = limit + reach
@@ -107,11 +127,12 @@ def _in_path(px, py, pr, x, y, hx, hy, rem, r, s, length, P, rpts, rcum, rstart,
 
 @numba.njit(_nrt=False, cache=True, inline="always")
 def path_obstacle(i, j, skip, P, geo, vehicle_route, vehicle_idx, vehicle_s, vehicle_v, vehicle_xy,
-                  walkers, ego, evx, evy):  # fmt: skip
+                  walkers, ego, evx, evy, ego_hw):  # fmt: skip
     """``(gap [m], lead code, lead speed along the path [m/s], crowded)`` for vehicle j.
 
     The gap is bumper to bumper along the route to the nearest obstacle in
-    path; ``skip`` names a vehicle to ignore. ``crowded`` says whether
+    path; ``skip`` names a vehicle to ignore; ``ego_hw`` is the path
+    half-width the ego car is checked against. ``crowded`` says whether
     anything is close enough that this step's moves could make it touch
     (else the backstop has nothing to check).
     """
@@ -149,8 +170,8 @@ def path_obstacle(i, j, skip, P, geo, vehicle_route, vehicle_idx, vehicle_s, veh
     best, lead, vlead = INF, LEAD_NONE, 0.0
     if ego_near:
         pr = P[P_EGO_R]
-        u, tx, ty = _in_path(ex, ey, pr, x, y, hx, hy, rem, r, s, length, P, rpts, rcum, rstart,
-                             lorigin, lshape, rcseg)  # fmt: skip
+        u, tx, ty = _in_path(ex, ey, pr, ego_hw, x, y, hx, hy, rem, r, s, length, P, rpts, rcum,
+                             rstart, lorigin, lshape, rcseg)  # fmt: skip
         if u - rj - pr < best:
             best, lead, vlead = u - rj - pr, LEAD_EGO, evx * tx + evy * ty
     pr = P[P_VEH_R]
@@ -159,8 +180,9 @@ def path_obstacle(i, j, skip, P, geo, vehicle_route, vehicle_idx, vehicle_s, veh
             break
         if not (vmask >> k) & 1 or k == skip:
             continue
-        u, tx, ty = _in_path(vehicle_xy[i, k, 0], vehicle_xy[i, k, 1], pr, x, y, hx, hy, rem, r, s,
-                             length, P, rpts, rcum, rstart, lorigin, lshape, rcseg)  # fmt: skip
+        u, tx, ty = _in_path(vehicle_xy[i, k, 0], vehicle_xy[i, k, 1], pr, P[P_PATH_HW], x, y, hx,
+                             hy, rem, r, s, length, P, rpts, rcum, rstart, lorigin, lshape,
+                             rcseg)  # fmt: skip
         if u - rj - pr < best:
             kx, ky = _tangent(rpts, rcum, rstart, vehicle_route[i, k], vehicle_idx[i, k])
             best, lead = u - rj - pr, k
@@ -171,8 +193,9 @@ def path_obstacle(i, j, skip, P, geo, vehicle_route, vehicle_idx, vehicle_s, veh
             break
         if not (wmask >> w) & 1:
             continue
-        u, tx, ty = _in_path(walkers[i, w, 0], walkers[i, w, 1], pr, x, y, hx, hy, rem, r, s,
-                             length, P, rpts, rcum, rstart, lorigin, lshape, rcseg)  # fmt: skip
+        u, tx, ty = _in_path(walkers[i, w, 0], walkers[i, w, 1], pr, P[P_PATH_HW], x, y, hx, hy,
+                             rem, r, s, length, P, rpts, rcum, rstart, lorigin, lshape,
+                             rcseg)  # fmt: skip
         if u - rj - pr < best:
             best, lead = u - rj - pr, LEAD_WALKER
             vlead = walkers[i, w, 3] * (walkers[i, w, 4] * tx + walkers[i, w, 5] * ty)
@@ -322,10 +345,15 @@ def move_vehicles_idm(i, P, geo, st, evx, evy):
     ego, vroute, vidx, vs, vv, vxy, walkers = st[0], st[3], st[4], st[5], st[6], st[7], st[8]
     v0, lead, gap, vlead, wait, goes, crowd = st[14], st[15], st[16], st[17], st[18], st[19], st[23]
     dt = P[P_DT]
+    # A car standing still since pass_after_s is passed where there is room, and backed off
+    # from where there is none (module docstring).
+    standing = st[24][i] >= P[P_PASS_AFTER] - 1e-9
+    ego_hw = P[P_PASS_HW] if standing else P[P_PATH_HW]
+    back_reach = P[P_VEH_R] + P[P_EGO_R] + BACK_OFF_ROOM_M  # [m] centre to centre
     nv = vs.shape[1]
     for j in range(nv):  # everyone decides on the same snapshot
         g, c, vl, cr = path_obstacle(i, j, -99, P, geo, vroute, vidx, vs, vv, vxy, walkers, ego,
-                                     evx, evy)  # fmt: skip
+                                     evx, evy, ego_hw)  # fmt: skip
         zg, zc = merge_stop(i, j, -99, P, rlen, rmerges, mpass, vroute, vs, vv)
         if zg < g:
             g, c, vl = zg, zc, 0.0
@@ -335,7 +363,7 @@ def move_vehicles_idm(i, P, geo, st, evx, evy):
         if goes[i, j]:
             k = lead[i, j]
             g, c, vl, cr = path_obstacle(i, j, k, P, geo, vroute, vidx, vs, vv, vxy, walkers, ego,
-                                         evx, evy)  # fmt: skip
+                                         evx, evy, ego_hw)  # fmt: skip
             zg, zc = merge_stop(i, j, k, P, rlen, rmerges, mpass, vroute, vs, vv)
             if zg < g:
                 g, c, vl = zg, zc, 0.0
@@ -356,15 +384,21 @@ def move_vehicles_idm(i, P, geo, st, evx, evy):
         if ds > room:
             ds = room
             v_new = min(v_new, ds / dt)
+        if ds <= 0.0 and standing and lead[i, j] == LEAD_EGO and wait[i, j] >= BACK_OFF_AFTER_S:
+            dx, dy = ego[i, 0] - vxy[i, j, 0], ego[i, 1] - vxy[i, j, 1]
+            if dx * dx + dy * dy < back_reach * back_reach:
+                ds = -BACK_OFF_MPS * dt
         r = vroute[i, j]
         s = vs[i, j] + ds
         idx = vidx[i, j]
         if s >= rlen[r]:
             s -= rlen[r]
             idx = 0
+        elif s < 0.0:
+            s += rlen[r]
         nx, ny, nidx = route_pose(rpts, rcum, rstart, r, s, idx)
         hit = LEAD_NONE
-        if ds > 0.0 and crowd[i, j]:
+        if ds != 0.0 and crowd[i, j]:
             hit = backstop(i, j, nx, ny, P, vxy, walkers, ego)
         if hit != LEAD_NONE:
             v_new = 0.0

@@ -20,8 +20,8 @@ from echodrive.sim.world import GRID_CELL_M
  P_WALK_TURN_P, P_HALF, P_NOISE, P_SOUND, P_MAX_STEPS, P_REW_STEP, P_REW_CRASH, P_RANGE,
  P_CELL, P_LANE_ADOPT, P_IDM, P_IDM_A, P_IDM_B, P_IDM_T, P_IDM_S0, P_IDM_DELTA, P_LOOKAHEAD,
  P_PATH_HW, P_ZONE_R, P_MERGE_GAP, P_WALK_MARGIN, P_NOISE_FRAC, P_DROPOUT, P_SLOTS,
- P_OBLIQUE_COS, P_IDM_HALF_INV_SQRT_AB, P_VEH_STEP_MAX) = range(36)  # fmt: skip
-NUM_PARAMS = 36
+ P_OBLIQUE_COS, P_IDM_HALF_INV_SQRT_AB, P_VEH_STEP_MAX, P_PASS_AFTER, P_PASS_HW) = range(38)  # fmt: skip
+NUM_PARAMS = 38
 #: [m] added to the widest circle that fits on a road to get ``progress.py``'s adopt_m
 LANE_ADOPT_MARGIN_M = 1.0
 
@@ -53,6 +53,9 @@ def scenario_params(cfg: ScenarioConfig) -> np.ndarray:
     # 10% for the integration's overshoot): the backstop's reach beyond contact.
     p[P_VEH_STEP_MAX] = 2.2 * cfg.red_speed_max_mps * cfg.control_period_s
     p[P_WALK_MARGIN] = cfg.walker_margin_m
+    # The path half-width a standing car is checked against once it has stood pass_after_s.
+    p[P_PASS_AFTER] = cfg.pass_after_s
+    p[P_PASS_HW] = min(cfg.red_radius_m + cfg.pass_clearance_m, cfg.path_half_width_m)
     p[P_NOISE_FRAC], p[P_DROPOUT] = cfg.range_noise_frac, cfg.echo_dropout_prob
     p[P_SLOTS] = 1.0 if cfg.slot_delays else 0.0
     # cos of the cut-off from a wall's normal; -1 (no ray is that oblique) when the model is off.

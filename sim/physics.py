@@ -76,7 +76,8 @@ _TWO_PI = 2.0 * math.pi
 # vehicles (route, idx, s, v, xy), 8 walkers, 9 rng, 10 cand, 11 near (sensing
 # scratch), 12 progress, 13 lane, 14 vehicle_v0, 15 vehicle_lead, 16-17 gap and
 # lead speed (IDM scratch), 18 vehicle_wait, 19 goes (IDM scratch), 20-22 the
-# step's start (vehicle_prev, walker_prev, ego_prev), 23 crowded (IDM scratch).
+# step's start (vehicle_prev, walker_prev, ego_prev), 23 crowded (IDM scratch), 24
+# ego_still (how long the ego car has stood still [s]).
 
 
 @numba.njit(_nrt=False, cache=True, inline="always")
@@ -110,6 +111,7 @@ def _reset_env(i, reseed, P, geo, st):
     st[1][i] = 0
     st[2][i] = 0.0
     st[12][i] = 0.0
+    st[24][i] = 0.0
     reset_lane(i, x, y, geo[10], geo[11], geo[12], st[13])
     place_vehicles(i, x, y, P, rpts, rcum, rstart, rlen, st[3], st[4], st[5], st[6], st[14], st[7],
                    rng)  # fmt: skip
@@ -179,6 +181,7 @@ def _advance(i, v, w, P, angles, offsets, geo, st, obs, step_prog):
     step_prog[i] = lane_progress(i, x0, y0, ego[i, 0], ego[i, 1], P[P_LANE_ADOPT], geo[10],
                                  geo[11], geo[12], st[13])  # fmt: skip
     prog[i] += step_prog[i]
+    st[24][i] = st[24][i] + dt if v == 0.0 and w == 0.0 else 0.0
     if P[P_IDM] > 0.0:
         move_vehicles_idm(i, P, geo, st, vx, vy)
         move_walkers_yielding(i, P, st[8], st[7], ego, st[9])
@@ -287,11 +290,13 @@ class BatchWorld:
         self._vlead = np.zeros((n, nv))
         self._goes = np.zeros((n, nv), dtype=np.int64)
         self._crowd = np.zeros((n, nv), dtype=np.bool_)
+        self.ego_still = np.zeros(n)  # [s] the ego car has stood still (idm: passing it)
         self._st = (self.ego, self.steps, self.dist, self.vehicle_route, self.vehicle_idx,
                     self.vehicle_s, self.vehicle_v, self.vehicle_xy, self.walkers, self.rng,
                     self._cand, self._near, self.progress, self.lane, self.vehicle_v0,
                     self.vehicle_lead, self._gap, self._vlead, self.vehicle_wait, self._goes,
-                    self._vehicle_prev, self._walker_prev, self.ego_prev, self._crowd)  # fmt: skip
+                    self._vehicle_prev, self._walker_prev, self.ego_prev, self._crowd,
+                    self.ego_still)  # fmt: skip
         self.needs_reset = np.zeros(n, dtype=np.bool_)
         self.obs = np.zeros((n, len(self.angles)), dtype=np.float32)
         self.final_obs = np.zeros_like(self.obs)

@@ -73,6 +73,11 @@ class ScenarioConfig:
     merge_zone_radius_m: float = 3.0  # [m] conflict zone around a merge; its stop line
     merge_gap_s: float = 3.0  # [s] a merging vehicle waits while traffic is this close to the zone
     walker_margin_m: float = 0.1  # [m] walkers keep this clear of the car, vehicles, each other
+    # A car that has stood still this long is passed like a parked car: vehicles then yield to
+    # it only if their body would come within pass_clearance_m of it, not their whole path
+    # width, so a vehicle stopped for a car waiting beside its lane does not wait forever.
+    pass_after_s: float = 2.0  # [s] of the car standing still
+    pass_clearance_m: float = 0.05  # [m] kept between a passing vehicle and the standing car
     # --- HC-SR04 sensor model ---------------------------------------------
     beam_width_deg: float = 15.0  # [deg] full cone, sampled by rays_per_sensor rays
     rays_per_sensor: int = 5
@@ -119,6 +124,8 @@ _RANGES: dict[str, tuple[float, float]] = {
     "merge_zone_radius_m": (0.5, 10.0),
     "merge_gap_s": (0.0, 30.0),
     "walker_margin_m": (0.0, 2.0),
+    "pass_after_s": (0.0, 1e9),
+    "pass_clearance_m": (0.0, 5.0),
     "beam_width_deg": (0.0, 60.0),
     "rays_per_sensor": (1, 31),
     "range_noise_std_m": (0.0, 1.0),

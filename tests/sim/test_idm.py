@@ -5,7 +5,14 @@ import pytest
 
 from echodrive.layout import Action
 from echodrive.sim import UrbanEnv, get_scenario
-from echodrive.sim.idm import LEAD_EGO, LEAD_WALKER
+from echodrive.sim.idm import (
+    BACK_OFF_AFTER_S,
+    BACK_OFF_MPS,
+    BACK_OFF_ROOM_M,
+    BACKSTOP_MARGIN_M,
+    LEAD_EGO,
+    LEAD_WALKER,
+)
 from echodrive.sim.world import build_world
 
 CFG = get_scenario("urban")
@@ -82,6 +89,93 @@ def test_a_vehicle_passes_a_car_standing_in_the_other_lane():
     assert env.world.vehicle_xy[0, 0, 1] > 10.0  # drove on past y = 0
 
 
+def _beside_the_lane(x_m: float, pass_after_s: float) -> tuple[UrbanEnv, list[float]]:
+    """A car standing at x = ``x_m`` in the ring road; a vehicle comes up its lane at 38.25.
+
+    Returns the env after 40 s and the centre distances between them, step by step.
+    """
+    cfg = get_scenario("urban", num_red=1, num_orange=0, pass_after_s=pass_after_s)
+    env = UrbanEnv(cfg, max_steps=10**6)
+    env.reset(seed=0)
+    env.world.place_ego(0, x_m, 0.0, -np.pi / 2)
+    env.world.place_vehicle(0, 0, RING, 25.0, 2.0)
+    w, dist = env.world, []
+    for _ in range(400):
+        _o, _r, term, _t, _i = env.step(Action.STOP)
+        assert not term
+        dist.append(float(np.hypot(*(w.vehicle_xy[0, 0] - w.ego[0, :2]))))
+    return env, dist
+
+
+def test_a_vehicle_passes_a_car_that_stands_beside_its_lane_once_it_has_stood_a_while():
+    # 2.25 m from the lane's centre: within the path (1.5 m + the car's 1 m), so the vehicle
+    # stops for it; the discs would clear by 0.25 m, more than pass_clearance_m, so once the
+    # car has stood pass_after_s the vehicle drives on past it, never closer than the backstop.
+    env, dist = _beside_the_lane(36.0, pass_after_s=CFG.pass_after_s)
+    w = env.world
+    assert w.vehicle_xy[0, 0, 1] > 10.0  # past y = 0
+    assert min(dist) >= CFG.ego_radius_m + R + 0.05 - EPS
+    assert w.ego_still[0] == pytest.approx(400 * CFG.control_period_s)
+    # Without the rule it waits for the car for good.
+    env, _ = _beside_the_lane(36.0, pass_after_s=1e6)
+    assert env.world.vehicle_xy[0, 0, 1] < 0.0 and env.world.vehicle_v[0, 0] == 0.0
+    assert env.world.vehicle_lead[0, 0] == LEAD_EGO
+
+
+def test_a_vehicle_still_waits_for_a_car_standing_in_its_path():
+    # 1.25 m from the lane's centre: a vehicle passing would touch it, so it waits.
+    env, _ = _beside_the_lane(37.0, pass_after_s=CFG.pass_after_s)
+    w = env.world
+    assert w.vehicle_xy[0, 0, 1] < 0.0 and w.vehicle_v[0, 0] == 0.0
+    assert w.vehicle_lead[0, 0] == LEAD_EGO
+
+
+def test_a_vehicle_backs_off_from_a_car_that_stands_just_in_front_of_it():
+    # The car cut in 0.3 m ahead of a standing vehicle: boxed in, it could never move again.
+    env = _scene(num_red=1)
+    w = env.world
+    env.world.place_vehicle(0, 0, RING, 25.0, 0.0)  # at y = -13.25, heading north
+    env.world.place_ego(0, 38.25, -13.25 + 2 * R + 0.3, -np.pi / 2)  # facing it
+    gaps, ys = [], []
+    for _ in range(200):
+        _o, _r, term, _t, _i = env.step(Action.STOP)
+        assert not term
+        gaps.append(w.ego[0, 1] - w.vehicle_xy[0, 0, 1] - CFG.ego_radius_m - R)
+        ys.append(w.vehicle_xy[0, 0, 1])
+    gaps = np.array(gaps)
+    assert (np.diff(ys) <= 1e-12).all()  # it only ever moves back
+    # It waits BACK_OFF_AFTER_S, then backs up until it has BACK_OFF_ROOM_M, and no further.
+    assert gaps[: int(BACK_OFF_AFTER_S / CFG.control_period_s) - 1].max() == pytest.approx(0.3)
+    assert BACK_OFF_ROOM_M <= gaps[-1] <= BACK_OFF_ROOM_M + BACK_OFF_MPS * CFG.control_period_s
+    assert w.vehicle_lead[0, 0] == LEAD_EGO
+
+
+def test_a_vehicle_backing_off_never_touches_the_vehicle_behind_it():
+    env = _scene(num_red=2)
+    w = env.world
+    env.world.place_vehicle(0, 0, RING, 25.0, 0.0)
+    env.world.place_vehicle(0, 1, RING, 25.0 - 2 * R - 0.4, 0.0)  # 0.4 m behind it
+    env.world.place_ego(0, 38.25, -13.25 + 2 * R + 0.3, -np.pi / 2)
+    for _ in range(200):
+        env.step(Action.STOP)
+        between = w.vehicle_xy[0, 0, 1] - w.vehicle_xy[0, 1, 1]
+        assert between >= 2 * R + BACKSTOP_MARGIN_M - EPS
+    assert between <= 2 * R + BACKSTOP_MARGIN_M + BACK_OFF_MPS * CFG.control_period_s
+
+
+def test_the_standing_time_restarts_when_the_car_moves():
+    env = _scene(num_red=0)
+    for _ in range(30):
+        env.step(Action.STOP)
+    assert env.world.ego_still[0] == pytest.approx(30 * CFG.control_period_s)
+    env.step(Action.LEFT)
+    assert env.world.ego_still[0] == 0.0
+    env.step(Action.STOP)
+    assert env.world.ego_still[0] == pytest.approx(CFG.control_period_s)
+    env.reset(seed=1)
+    assert env.world.ego_still[0] == 0.0
+
+
 def test_joining_vehicle_waits_at_the_roundabout_entry_while_traffic_passes():
     """South entry: the joining route yields to a vehicle circulating towards the merge."""
     g = build_world(CFG)
@@ -136,7 +230,9 @@ def test_stop_lines_leave_the_joined_lane_free():
             assert dist >= CFG.path_half_width_m + R, (m, q, dist)
 
 
-@pytest.mark.parametrize("field", ["idm_s0_m", "idm_T_s", "idm_delta", "merge_gap_s"])
+@pytest.mark.parametrize(
+    "field", ["idm_s0_m", "idm_T_s", "idm_delta", "merge_gap_s", "pass_after_s", "pass_clearance_m"]
+)
 def test_idm_fields_are_range_checked(field):
     from echodrive.errors import ConfigError
 
