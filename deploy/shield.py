@@ -219,11 +219,11 @@ def check_distances(value: object, source: str) -> np.ndarray:
     return table.astype(np.float32)
 
 
-def check_margin_m(value: object) -> float:
+def check_margin_m(value: object, name: str = "shield_margin_m") -> float:
     """``value`` as a float if it is a valid margin in ``[0, 1]`` [m], else ConfigError."""
     ok = isinstance(value, (int, float)) and not isinstance(value, bool)
     if not ok or not math.isfinite(value) or not 0.0 <= value <= 1.0:
-        raise ConfigError(f"shield_margin_m must be a number of metres in [0, 1], got {value!r}")
+        raise ConfigError(f"{name} must be a number of metres in [0, 1], got {value!r}")
     return float(value)
 
 

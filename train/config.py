@@ -178,12 +178,16 @@ class TabularHyperparameters:
     #: clear ahead instead of 0.43 m): no walker is ever touched, but a policy
     #: trained without it stalls wherever the roads are narrow.
     shield_blind_gaps: bool = False
+    #: The shield's margin for LEFT and RIGHT; None: ``shield_margin_m``. A smaller one
+    #: lets a car the margin has stopped close to something turn away from it.
+    shield_turn_margin_m: float | None = None  # [m]
     #: The older single-distance safety stop, kept so runs trained with it read back
     #: as they were; 0: off. Not used together with ``shield_margin_m``.
     safety_stop_m: float = SAFETY_STOP_OFF  # [m]
 
     def validate(self) -> None:
-        _check_shield(self.shield_margin_m, self.safety_stop_m, self.shield_blind_gaps)
+        _check_shield(self.shield_margin_m, self.safety_stop_m, self.shield_blind_gaps,
+                      self.shield_turn_margin_m)  # fmt: skip
         _check_unit("learning_rate", self.learning_rate)
         _check_unit("discount", self.discount)
         _check_positive("num_envs", self.num_envs)
@@ -253,12 +257,16 @@ class MlpHyperparameters:
     #: clear ahead instead of 0.43 m): no walker is ever touched, but a policy
     #: trained without it stalls wherever the roads are narrow.
     shield_blind_gaps: bool = False
+    #: The shield's margin for LEFT and RIGHT; None: ``shield_margin_m``. A smaller one
+    #: lets a car the margin has stopped close to something turn away from it.
+    shield_turn_margin_m: float | None = None  # [m]
     #: The older single-distance safety stop, kept so runs trained with it read back
     #: as they were; 0: off. Not used together with ``shield_margin_m``.
     safety_stop_m: float = SAFETY_STOP_OFF  # [m]
 
     def validate(self) -> None:
-        _check_shield(self.shield_margin_m, self.safety_stop_m, self.shield_blind_gaps)
+        _check_shield(self.shield_margin_m, self.safety_stop_m, self.shield_blind_gaps,
+                      self.shield_turn_margin_m)  # fmt: skip
         if not 0.0 < self.learning_rate <= 10.0:
             raise ConfigError(f"learning_rate must be in (0, 10], got {self.learning_rate}")
         _check_unit("discount", self.discount)
@@ -304,11 +312,17 @@ MLP_PRESETS: dict[str, MlpHyperparameters] = {
 Hyperparameters = TabularHyperparameters | MlpHyperparameters
 
 
-def _check_shield(margin_m: float | None, stop_m: float, blind_gaps: bool) -> None:
+def _check_shield(
+    margin_m: float | None, stop_m: float, blind_gaps: bool, turn_margin_m: float | None
+) -> None:
     if not isinstance(blind_gaps, bool):
         raise ConfigError(f"shield_blind_gaps must be true or false, got {blind_gaps!r}")
     if margin_m is not None:
         check_margin_m(margin_m)
+    if turn_margin_m is not None:
+        if margin_m is None:
+            raise ConfigError("shield_turn_margin_m needs shield_margin_m: it is its turns' part")
+        check_margin_m(turn_margin_m, "shield_turn_margin_m")
     ok = isinstance(stop_m, (int, float)) and not isinstance(stop_m, bool)
     if not ok or not math.isfinite(stop_m) or not 0.0 <= stop_m < RANGE_MAX_M:
         raise ConfigError(
@@ -358,6 +372,7 @@ def hyperparameters_from_json(cls: type[H], data: Any, source: str, algo: str) -
         kwargs.setdefault("safety_stop_m", SAFETY_STOP_OFF)
         kwargs.setdefault("shield_margin_m", None)
         kwargs.setdefault("shield_blind_gaps", False)
+        kwargs.setdefault("shield_turn_margin_m", None)
         if "bin_edges_m" in kwargs:
             kwargs["bin_edges_m"] = tuple(float(e) for e in kwargs["bin_edges_m"])
         hp = cls(**kwargs)

@@ -75,7 +75,7 @@ def test_configs_from_before_the_shield_read_back_as_they_trained():
         spec = learner_spec(algo)
         data = hyperparameters_to_json(spec.default_hyperparameters())
         assert data["shield_margin_m"] == DEFAULT_SHIELD_MARGIN_M and data["safety_stop_m"] == 0
-        del data["shield_margin_m"], data["shield_blind_gaps"]
+        del data["shield_margin_m"], data["shield_blind_gaps"], data["shield_turn_margin_m"]
         data["safety_stop_m"] = 0.25
         hp = spec.hyperparameters_from_json(data, "config.json")
         assert hp.shield_margin_m is None
@@ -102,9 +102,27 @@ def test_shield_defaults_on_is_off_in_the_paper_preset_and_is_validated():
             ("safety_stop_m", 4.0, "safety_stop_m"),
             ("safety_stop_m", 0.25, "two safety rules"),
             ("shield_blind_gaps", "yes", "shield_blind_gaps"),
+            ("shield_turn_margin_m", -0.01, "shield_turn_margin_m"),
         ):
             with pytest.raises(ConfigError, match=match):
                 dataclasses.replace(hp, **{field: bad}).validate()
+        with pytest.raises(ConfigError, match="shield_turn_margin_m needs shield_margin_m"):
+            dataclasses.replace(hp, shield_margin_m=None, shield_turn_margin_m=0.05).validate()
+
+
+def test_a_smaller_turn_margin_lowers_only_the_turns_rows():
+    for algo in ALGOS:
+        hp = learner_spec(algo).default_hyperparameters("default")
+        table = shield_for(hp, "urban")
+        tight = shield_for(dataclasses.replace(hp, shield_turn_margin_m=0.05), "urban")
+        same = shield_for(dataclasses.replace(hp, shield_turn_margin_m=hp.shield_margin_m), "urban")
+        np.testing.assert_array_equal(same, table)
+        np.testing.assert_array_equal(tight[[Action.FORWARD, Action.STOP]],
+                                      table[[Action.FORWARD, Action.STOP]])  # fmt: skip
+        turns = [Action.LEFT, Action.RIGHT]
+        assert (tight[turns] < table[turns]).all()
+        # The turns' rows of the table at that margin: about 0.1 m less straight ahead (cone samples).
+        assert tight[Action.LEFT, 3] == pytest.approx(table[Action.LEFT, 3] - 0.10, abs=2e-3)
 
 
 def test_training_transitions_obey_the_shield():

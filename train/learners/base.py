@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from echodrive.deploy.shield import CarMotion, shield_distances, stop_distances
+from echodrive.layout import Action
 from echodrive.train.learners import learner_spec
 
 if TYPE_CHECKING:
@@ -98,7 +99,8 @@ def shield_for(hp: Any, scenario: str) -> np.ndarray:
 
     The geometric table of the car's body, speed, turn rate, control period
     and sensor cones when ``hp.shield_margin_m`` is set (with the blind gaps
-    checked for the scenario's walkers if ``hp.shield_blind_gaps``), else the
+    checked for the scenario's walkers if ``hp.shield_blind_gaps``, and the
+    turns' rows at ``hp.shield_turn_margin_m`` if that is set), else the
     older single-distance stop (``hp.safety_stop_m``; 0: no shield, all zeros).
     """
     from echodrive.sim import get_scenario
@@ -115,7 +117,11 @@ def shield_for(hp: Any, scenario: str) -> np.ndarray:
         rays_per_sensor=cfg.rays_per_sensor,
         obstacle_radius_m=cfg.orange_radius_m if hp.shield_blind_gaps else None,
     )
-    return shield_distances(motion, hp.shield_margin_m)
+    table = shield_distances(motion, hp.shield_margin_m)
+    if hp.shield_turn_margin_m is not None:
+        turns = shield_distances(motion, hp.shield_turn_margin_m)
+        table[[Action.LEFT, Action.RIGHT]] = turns[[Action.LEFT, Action.RIGHT]]
+    return table
 
 
 def run_shield(config: dict[str, Any]) -> np.ndarray:
