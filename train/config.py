@@ -142,11 +142,15 @@ class RewardShaping:
 PAPER_REWARD = RewardShaping()
 #: The default shaping: 36 per metre of progress (+10 for a step of FORWARD
 #: along a lane) and -5 per step, which cancels the paper's +5 for staying
-#: alive, so parking earns nothing and a crash still costs 500. Measured in
-#: urban, MLP-SARSA over 17,500 episodes: F1 with progress 0.83 (per-episode
-#: F1 0.91); without a progress term a car that parks is paid as well as one
-#: that drives, and the learners park or circle.
-DRIVING_REWARD = RewardShaping(progress_per_m=36.0, step=-5.0)
+#: alive, so parking earns nothing and a crash still costs 500; and -100 for
+#: every 3 s (30 steps) standing still, so a car that has parked for good pays
+#: for it while one that waits a moment for traffic pays little. Without a
+#: progress term a car that parks is paid as well as one that drives, and the
+#: learners park or circle. The stall cost, measured in urban over 6,000
+#: episodes (64 drives of 6,000 steps): MLP-SARSA 0.90 -> 1.34 km per collision
+#: or stall (seed 0; seed 1 1.34 -> 1.76), SARSA 0.04 -> 0.12, F1 with progress
+#: 0.13 -> 0.42.
+DRIVING_REWARD = RewardShaping(progress_per_m=36.0, step=-5.0, stall_steps=30, stall_cost=-100.0)
 
 
 #: Tabular bin edges [m] from the car's body: "danger" below 0.3 m (one 0.28 m
