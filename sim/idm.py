@@ -13,11 +13,9 @@ is each vehicle's desired speed):
   ring) the joining vehicle does not pass the stop line ``merge_zone_radius_m``
   before the merge point while another vehicle is in the zone or approaches it
   on the lane it joins within ``merge_gap_s`` (or is stopped at its edge).
-- :func:`resolve_waits`: the deadlock rule. Vehicles that wait for each other
-  in a cycle would wait forever; in a cycle of two the vehicle that has the
-  other on its left goes first (priority to the right; the lower index if
-  that does not decide), in a longer cycle the lowest index goes. It then
-  ignores the vehicle it waited for, this step.
+- ``deadlock.resolve_waits``: the deadlock rule between vehicles that wait for
+  each other in a cycle; the chosen one ignores the vehicle it waited for,
+  this step.
 - Passing a standing car: once the ego car has stood still for
   ``pass_after_s``, vehicles check it against a path half-width of their own
   radius plus ``pass_clearance_m`` instead of ``path_half_width_m``, as
@@ -47,6 +45,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from echodrive.sim.deadlock import STOPPED_MPS, resolve_waits
 from echodrive.sim.geometry import INF
 from echodrive.sim.lanegrid import route_offset
 from echodrive.sim.params import (
@@ -67,22 +66,13 @@ from echodrive.sim.params import (
     P_WALK_R,
     P_ZONE_R,
 )
-from echodrive.sim.traffic import route_pose
+from echodrive.sim.traffic import route_pose, route_tangent
 
 LEAD_NONE, LEAD_EGO, LEAD_WALKER = -1, -2, -3
 BACKSTOP_MARGIN_M = 0.05  # [m] the backstop keeps discs this far apart
-STOPPED_MPS = 0.05  # [m/s] slower than this counts as standing (vehicle_wait)
 BACK_OFF_AFTER_S = 3.0  # [s] a vehicle waits this long for a standing car before backing off
 BACK_OFF_ROOM_M = 1.0  # [m] bumper to bumper: it backs off until it has this much room
 BACK_OFF_MPS = 0.5  # [m/s] how fast it backs up
-
-
-@numba.njit(_nrt=False, cache=True, inline="always")
-def _tangent(rpts, rcum, rstart, route, idx):
-    """Unit tangent of segment ``idx`` of a route."""
-    k = rstart[route] + idx
-    n = rcum[k + 1] - rcum[k]
-    return (rpts[k + 1, 0] - rpts[k, 0]) / n, (rpts[k + 1, 1] - rpts[k, 1]) / n
 
 
 @numba.njit(_nrt=False, cache=True, inline="always")
@@ -142,7 +132,7 @@ def path_obstacle(i, j, skip, P, geo, vehicle_route, vehicle_idx, vehicle_s, veh
     x, y = vehicle_xy[i, j, 0], vehicle_xy[i, j, 1]
     r, s, idx = vehicle_route[i, j], vehicle_s[i, j], vehicle_idx[i, j]
     length = rlen[r]
-    hx, hy = _tangent(rpts, rcum, rstart, r, idx)
+    hx, hy = route_tangent(rpts, rcum, rstart, r, idx)
     rem = rcum[rstart[r] + idx + 1] - s  # [m] left on the current segment
     rj = P[P_VEH_R]
     close = rj + BACKSTOP_MARGIN_M + P[P_VEH_STEP_MAX]  # [m] plus the other's radius
@@ -184,7 +174,7 @@ def path_obstacle(i, j, skip, P, geo, vehicle_route, vehicle_idx, vehicle_s, veh
                              hy, rem, r, s, length, P, rpts, rcum, rstart, lorigin, lshape,
                              rcseg)  # fmt: skip
         if u - rj - pr < best:
-            kx, ky = _tangent(rpts, rcum, rstart, vehicle_route[i, k], vehicle_idx[i, k])
+            kx, ky = route_tangent(rpts, rcum, rstart, vehicle_route[i, k], vehicle_idx[i, k])
             best, lead = u - rj - pr, k
             vlead = vehicle_v[i, k] * (kx * tx + ky * ty)
     pr = P[P_WALK_R]
@@ -268,47 +258,6 @@ def idm_acceleration(P, v, v0, gap, vlead):
     s_star = P[P_IDM_S0] + max(0.0, v * P[P_IDM_T] + v * dv * P[P_IDM_HALF_INV_SQRT_AB])
     q = s_star / max(gap, 1e-3)
     return a_max * (free - q * q)
-
-
-@numba.njit(_nrt=False, cache=True, inline="always")
-def _is_left_of(i, j, k, rpts, rcum, rstart, vehicle_route, vehicle_idx, vehicle_xy):
-    """Is vehicle k on vehicle j's left (counter-clockwise of its heading)?"""
-    tx, ty = _tangent(rpts, rcum, rstart, vehicle_route[i, j], vehicle_idx[i, j])
-    dx, dy = vehicle_xy[i, k, 0] - vehicle_xy[i, j, 0], vehicle_xy[i, k, 1] - vehicle_xy[i, j, 1]
-    return tx * dy - ty * dx > 0.0
-
-
-@numba.njit(_nrt=False, cache=True, inline="always")
-def resolve_waits(i, rpts, rcum, rstart, vehicle_route, vehicle_idx, vehicle_v, vehicle_xy, vehicle_lead,
-                  goes):  # fmt: skip
-    """Mark in ``goes[i]`` the vehicles that break a cycle of waits (module docstring).
-
-    A vehicle waits for its lead when it stands (slower than ``STOPPED_MPS``);
-    a ring of vehicles that follow each other at speed is no deadlock.
-    """
-    nv = vehicle_lead.shape[1]
-    for j in range(nv):
-        goes[i, j] = 0
-    for j in range(nv):
-        k = vehicle_lead[i, j]
-        if k < 0 or vehicle_v[i, j] >= STOPPED_MPS:
-            continue
-        if vehicle_lead[i, k] == j and vehicle_v[i, k] < STOPPED_MPS:  # two wait for each other
-            lj = _is_left_of(i, j, k, rpts, rcum, rstart, vehicle_route, vehicle_idx, vehicle_xy)
-            lk = _is_left_of(i, k, j, rpts, rcum, rstart, vehicle_route, vehicle_idx, vehicle_xy)
-            if lj != lk:
-                goes[i, j] = 1 if lj else 0
-            else:
-                goes[i, j] = 1 if j < k else 0
-            continue
-        lowest, c = j, k
-        for _n in range(nv):  # follow the chain of standing vehicles; back at j: a cycle
-            if c < 0 or c == j or vehicle_v[i, c] >= STOPPED_MPS:
-                break
-            lowest = min(lowest, c)
-            c = vehicle_lead[i, c]
-        if c == j and lowest == j:
-            goes[i, j] = 1
 
 
 @numba.njit(_nrt=False, cache=True, inline="always")

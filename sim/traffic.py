@@ -65,6 +65,14 @@ def route_pose(rpts, rcum, rstart, route, s, idx):
     return x, y, idx
 
 
+@numba.njit(_nrt=False, cache=True, inline="always")
+def route_tangent(rpts, rcum, rstart, route, idx):
+    """Unit tangent of segment ``idx`` of a route."""
+    k = rstart[route] + idx
+    n = rcum[k + 1] - rcum[k]
+    return (rpts[k + 1, 0] - rpts[k, 0]) / n, (rpts[k + 1, 1] - rpts[k, 1]) / n
+
+
 @numba.njit(_nrt=False, cache=True)
 def route_heading(rpts, rstart, route, idx):
     """Heading [rad] of segment ``idx`` of a route."""
