@@ -16,12 +16,16 @@ import math
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-import numpy as np
-
 from echodrive.deploy.discretize import validate_edges
 from echodrive.deploy.shield import DEFAULT_SHIELD_MARGIN_M, check_margin_m
 from echodrive.errors import ConfigError
-from echodrive.layout import RANGE_MAX_M, SENSOR_ANGLES_DEG
+from echodrive.layout import RANGE_MAX_M
+from echodrive.train.reward import (  # noqa: F401  (re-exported: the presets' parts)
+    DRIVING_REWARD,
+    FRONT_SENSORS,
+    PAPER_REWARD,
+    RewardShaping,
+)
 
 PRESETS: tuple[str, ...] = ("default", "paper")
 SAFETY_STOP_OFF = 0.0  # [m] ``safety_stop_m`` of a run without the older stop
@@ -29,6 +33,8 @@ SAFETY_STOP_OFF = 0.0  # [m] ``safety_stop_m`` of a run without the older stop
 PAPER_ITERATIONS = 17_500
 #: Training-episode step limit; the paper's TP is "reached the limit uncrashed".
 DEFAULT_MAX_STEPS = 1000  # [steps] of CONTROL_PERIOD_S = 0.1 s, i.e. 100 s
+#: The longest n-step return a learner takes (``learners/nstep.py``) [steps].
+MAX_N_STEP = 100
 
 
 @dataclass(frozen=True)
@@ -59,98 +65,6 @@ class EpsilonSchedule:
             raise ConfigError(f"epsilon decay_episodes must be >= 0, got {self.decay_episodes}")
 
 
-#: Indices of the sensors within +-30 degrees of the heading (-30, 0, +30).
-FRONT_SENSORS: tuple[int, ...] = tuple(i for i, a in enumerate(SENSOR_ANGLES_DEG) if abs(a) <= 30.0)
-
-
-@dataclass(frozen=True)
-class RewardShaping:
-    """Terms the learners add to the scenario's reward; beyond the paper.
-
-    The paper rewards +5 per step alive and -500 per crash (Section III-A,
-    the scenario's ``reward_step`` and ``reward_crash``). In a world whose
-    traffic yields, that pays a parked car as well as a driving one, so the
-    default (``DRIVING_REWARD``) adds a term for progress along the lanes
-    (``info["progress_m"]``, negative against a lane's direction) and a cost
-    per step. ``--preset paper`` adds nothing.
-    """
-
-    progress_per_m: float = 0.0  # [reward / m] of progress along the lane this step
-    step: float = 0.0  # [reward / step] added to every step (negative: a cost of time)
-    #: A cost for coming close ahead: ``near_per_m * (near_m - r)`` for the
-    #: nearest reading ``r`` [m] of the sensors within +-30 degrees of the heading
-    #: (``FRONT_SENSORS``) below ``near_m`` after the step, so near misses teach
-    #: what only crashes would otherwise. The side sensors are left out: a car
-    #: keeping its lane has the border 0.8 m off its -75 degree sensor.
-    near_m: float = 0.0  # [m]
-    near_per_m: float = 0.0  # [reward / m]
-    #: A cost for standing still too long: ``stall_cost`` is added each time the
-    #: car completes ``stall_steps`` consecutive STOP steps (chosen, or the only
-    #: action the safety shield allows), so a car that waits briefly for a gap
-    #: pays nothing, and one parked where it can never move again pays it every
-    #: ``stall_steps``. 0 steps: off.
-    stall_steps: int = 0  # [steps]
-    stall_cost: float = 0.0  # [reward]
-
-    @property
-    def uses_ranges(self) -> bool:
-        return self.near_m > 0.0 and self.near_per_m != 0.0
-
-    @property
-    def uses_stalls(self) -> bool:
-        return self.stall_steps > 0 and self.stall_cost != 0.0
-
-    def shaped(
-        self,
-        reward: np.ndarray,
-        progress_m: np.ndarray,
-        ranges_m: np.ndarray | None,
-        still_steps: np.ndarray | None = None,
-    ) -> np.ndarray:
-        """The learner's reward for one vector step.
-
-        ``ranges_m`` are the readings the step led to; ``still_steps`` how many
-        consecutive STOP steps each car has made, this one included.
-        """
-        out = reward
-        if self.progress_per_m != 0.0 or self.step != 0.0:
-            out = out + self.step + self.progress_per_m * np.asarray(progress_m)
-        if self.uses_ranges and ranges_m is not None:
-            nearest = np.asarray(ranges_m)[:, FRONT_SENSORS].min(axis=1)
-            out = out - self.near_per_m * np.maximum(0.0, self.near_m - nearest)
-        if self.uses_stalls and still_steps is not None:
-            due = (still_steps > 0) & (still_steps % self.stall_steps == 0)
-            out = out + np.where(due, self.stall_cost, 0.0)
-        return out
-
-    def validate(self) -> None:
-        for name in ("progress_per_m", "step", "near_m", "near_per_m", "stall_cost"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and abs(v) <= 1e4):
-                raise ConfigError(
-                    f"reward {name} must be a finite number in [-1e4, 1e4], got {v!r}"
-                )
-        if self.near_m < 0.0:
-            raise ConfigError(f"reward near_m must be >= 0, got {self.near_m}")
-        if not isinstance(self.stall_steps, int) or isinstance(self.stall_steps, bool):
-            raise ConfigError(f"reward stall_steps must be an integer, got {self.stall_steps!r}")
-        if self.stall_steps < 0:
-            raise ConfigError(f"reward stall_steps must be >= 0, got {self.stall_steps}")
-
-
-#: No shaping: the paper's reward exactly.
-PAPER_REWARD = RewardShaping()
-#: The default shaping: 36 per metre of progress (+10 for a step of FORWARD
-#: along a lane) and -5 per step, which cancels the paper's +5 for staying
-#: alive, so parking earns nothing and a crash still costs 500; and -100 for
-#: every 3 s (30 steps) standing still, so a car that has parked for good pays
-#: for it while one that waits a moment for traffic pays little. Without a
-#: progress term a car that parks is paid as well as one that drives, and the
-#: learners park or circle. The stall cost, measured in urban over 6,000
-#: episodes (64 drives of 6,000 steps): MLP-SARSA 0.90 -> 1.34 km per collision
-#: or stall (seed 0; seed 1 1.34 -> 1.76), SARSA 0.04 -> 0.12, F1 with progress
-#: 0.13 -> 0.42.
-DRIVING_REWARD = RewardShaping(progress_per_m=36.0, step=-5.0, stall_steps=30, stall_cost=-100.0)
 
 
 #: Tabular bin edges [m] from the car's body: "danger" below 0.3 m (one 0.28 m
@@ -174,6 +88,9 @@ class TabularHyperparameters:
     #: Bin edges [m]; (len + 1) ** 7 states (4 bins -> 16,384 table rows).
     bin_edges_m: tuple[float, ...] = TABULAR_BIN_EDGES_M
     reward: RewardShaping = DRIVING_REWARD
+    #: Steps of reward in each TD target before it bootstraps (``learners/nstep.py``);
+    #: 1: Algorithm 1's one-step update.
+    n_step: int = 1
     #: Initial Q of FORWARD, LEFT and RIGHT; STOP starts at 0 (see ``INITIAL_Q_MOVE``).
     initial_q_move: float = 0.0  # [reward units]
     #: The safety shield's margin (``deploy/shield.py``); None turns the geometric shield off.
@@ -195,6 +112,7 @@ class TabularHyperparameters:
         _check_unit("learning_rate", self.learning_rate)
         _check_unit("discount", self.discount)
         _check_positive("num_envs", self.num_envs)
+        _check_n_step(self.n_step)
         self.epsilon.validate()
         self.reward.validate()
         validate_edges(self.bin_edges_m)
@@ -250,6 +168,9 @@ class MlpHyperparameters:
     lr_floor: float = 0.05
     torch_threads: int = 1
     reward: RewardShaping = DRIVING_REWARD
+    #: Steps of reward in each TD target before it bootstraps (``learners/nstep.py``);
+    #: 1: the paper's one-step SARSA target.
+    n_step: int = 1
     #: Initial Q of FORWARD, LEFT and RIGHT (the output biases); STOP starts at 0.
     initial_q_move: float = 0.0  # [reward units]
     #: Factor on the last layer's initial weights: small, so the biases' prior
@@ -281,6 +202,7 @@ class MlpHyperparameters:
             _check_positive(name, getattr(self, name))
         for name in ("target_update_every", "torch_threads"):
             _check_positive(name, getattr(self, name))
+        _check_n_step(self.n_step)
         if self.learning_starts < 0:
             raise ConfigError(f"learning_starts must be >= 0, got {self.learning_starts}")
         _check_unit("crash_fraction", self.crash_fraction)
@@ -341,6 +263,11 @@ def _check_unit(name: str, value: float) -> None:
         raise ConfigError(f"{name} must be in [0, 1], got {value}")
 
 
+def _check_n_step(value: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or not 1 <= value <= MAX_N_STEP:
+        raise ConfigError(f"n_step must be an integer in [1, {MAX_N_STEP}], got {value!r}")
+
+
 def _check_positive(name: str, value: int) -> None:
     if not isinstance(value, int) or value <= 0:
         raise ConfigError(f"{name} must be a positive integer, got {value!r}")
@@ -377,6 +304,7 @@ def hyperparameters_from_json(cls: type[H], data: Any, source: str, algo: str) -
         kwargs.setdefault("shield_margin_m", None)
         kwargs.setdefault("shield_blind_gaps", False)
         kwargs.setdefault("shield_turn_margin_m", None)
+        kwargs.setdefault("n_step", 1)  # ... and one written before n-step returns, on one step
         if "bin_edges_m" in kwargs:
             kwargs["bin_edges_m"] = tuple(float(e) for e in kwargs["bin_edges_m"])
         hp = cls(**kwargs)

@@ -33,6 +33,7 @@ from echodrive.train.checkpoint import (
 )
 from echodrive.train.learners import learner_spec
 from echodrive.train.learners.base import Learner, Transition, shield_for
+from echodrive.train.learners.nstep import NStepReturns
 from echodrive.train.metrics import Readings
 from echodrive.train.metrics_csv import EpisodeRecord, append_metrics, truncate_metrics
 
@@ -215,6 +216,7 @@ class _Stepper:
         self.actions, _ = self.behave(self.feats, obs)
         self.ep_return = np.zeros(hp.num_envs, dtype=np.float64)
         self.still = np.zeros(hp.num_envs, dtype=np.int64)  # consecutive STOP steps per env
+        self.returns = NStepReturns(hp.n_step, hp.discount)
 
     def behave(self, feats: np.ndarray, ranges_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Epsilon-greedy actions in ``feats`` among those the shield allows on ``ranges_m``,
@@ -230,26 +232,27 @@ class _Stepper:
         run.env_steps += self.hp.num_envs
         run.readings.record_step(info["collision"])
         done = terminated | truncated
-        arrived = None  # the readings each action led to (a finished episode's last ones)
-        if self.hp.reward.uses_ranges:
-            arrived = obs.copy()
-            arrived[done] = info["final_obs"][done]
-        self.still = np.where(self.actions == Action.STOP, self.still + 1, 0)
-        reward = self.hp.reward.shaped(reward, info["progress_m"], arrived, self.still)
-        self.still[done] = 0
-        self.ep_return += reward
         next_feats = learner.features(obs)
+        # The readings each action led to (a finished episode's last ones): the
+        # bootstrap state, not the reset one.
         boot_feats, boot_obs = next_feats, obs
-        if done.any():  # bootstrap from the state the action led to, not the reset one
+        if done.any():
             boot_feats, boot_obs = next_feats.copy(), obs.copy()
             boot_obs[done] = info["final_obs"][done]
             boot_feats[done] = learner.features(boot_obs[done])
         next_actions, next_allowed = self.behave(boot_feats, boot_obs)
-        loss = learner.update(
+        self.still = np.where(self.actions == Action.STOP, self.still + 1, 0)
+        blocked = (next_allowed.sum(axis=1) == 1) & ~terminated  # only STOP allowed there
+        reward = self.hp.reward.shaped(reward, info["progress_m"], boot_obs, self.still, blocked)
+        self.still[done] = 0
+        self.ep_return += reward
+        ready = self.returns.push(
             Transition(
                 self.feats, self.actions, reward, boot_feats, next_actions, terminated, next_allowed
-            )
+            ),
+            done,
         )
+        loss = None if ready is None else learner.update(ready)
         if loss is not None:
             run.loss_sum += loss
             run.loss_n += 1

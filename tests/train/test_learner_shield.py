@@ -42,6 +42,7 @@ def test_training_counts_consecutive_stop_steps_per_env():
         num_envs=4,
         epsilon=EpsilonSchedule(start=0.0, end=0.0, decay_episodes=0),
         reward=RewardShaping(stall_steps=3, stall_cost=-7.0),
+        n_step=1,  # one transition per step: the rewards as the loop shaped them
     )
     learner = learner_spec("sarsa").make(hp, np.random.default_rng(0), 0)
     learner.q_table[:, Action.STOP] = 1.0  # a table that always stands still
@@ -171,6 +172,48 @@ def test_training_transitions_obey_the_shield():
     assert (actions[partly] != Action.STOP).any()  # a partly blocked car may still move
     np.testing.assert_array_equal(next_allowed, allowed_actions(next_feats, shield))
     assert next_allowed[np.arange(len(next_actions)), next_actions].all()
+
+
+def test_training_charges_the_blocked_cost_where_the_shield_allows_only_stop():
+    """``reward.blocked`` falls on exactly the steps that end where only STOP is allowed."""
+    from echodrive.sim import UrbanVectorEnv
+    from echodrive.train.loop import _Run, _Stepper, forward_step_m
+    from echodrive.train.metrics import Readings
+
+    hp = dataclasses.replace(
+        MlpHyperparameters(),
+        num_envs=16,
+        epsilon=EpsilonSchedule(start=1.0, end=1.0, decay_episodes=0),
+        learning_starts=10**9,
+        reward=RewardShaping(blocked=-50.0),
+    )
+    shield = shield_for(hp, "urban")
+    rng = np.random.default_rng(3)
+    learner = learner_spec("mlp-sarsa").make(hp, rng, 0)
+    seen: list[Transition] = []
+    real_update = learner.update
+
+    def record(t: Transition) -> float | None:
+        seen.append(Transition(*(np.array(v, copy=True) for v in vars(t).values())))
+        return real_update(t)
+
+    learner.update = record
+    env = UrbanVectorEnv(hp.num_envs, "urban", max_steps=40, autoreset_mode="same_step")
+    try:
+        run = _Run(Readings(forward_step_m("urban")), 0, 0)
+        stepper = _Stepper(env, learner, hp, shield, rng, run, 7)
+        for _ in range(300):
+            stepper.step(budget=10**9)
+    finally:
+        env.close()
+    rewards = np.concatenate([t.rewards for t in seen])
+    crashed = np.concatenate([t.terminated for t in seen])
+    next_feats = np.concatenate([t.next_features for t in seen])
+    only_stop = allowed_actions(next_feats, shield).sum(axis=1) == 1
+    blocked = only_stop & ~crashed
+    assert blocked.sum() > 20 and (~blocked & ~crashed).sum() > 20
+    np.testing.assert_array_equal(rewards[~crashed], np.where(blocked[~crashed], -45.0, 5.0))
+    assert (rewards[crashed] < -400.0).all()  # a crash is not charged twice
 
 
 def test_q_learning_maxes_over_the_allowed_actions_only():

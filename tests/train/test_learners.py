@@ -215,7 +215,7 @@ def test_numpy_acting_follows_the_live_torch_network():
 
 
 def test_replay_buffer_wraps_and_round_trips():
-    buf = ReplayBuffer(5)
+    buf = ReplayBuffer(5, 0.9)
     for k in range(3):
         obs = np.full((2, 7), k, np.float32)
         buf.add(
@@ -223,9 +223,14 @@ def test_replay_buffer_wraps_and_round_trips():
         )
     assert buf.size == 5 and buf.pos == 1
     assert sorted(buf.actions.tolist()) == [0, 1, 1, 2, 2]
-    other = ReplayBuffer(5)
+    other = ReplayBuffer(5, 0.9)
     other.load_state_dict(buf.state_dict())
     assert other.pos == 1 and np.array_equal(other.obs, buf.obs)
+    assert np.allclose(other.discounts, 0.9)  # one-step transitions: the learner's discount
+    older = {k: v for k, v in buf.state_dict().items() if k != "discounts"}
+    other = ReplayBuffer(5, 0.5)
+    other.load_state_dict(older)  # saved before n-step returns: one-step discounts
+    assert np.allclose(other.discounts, 0.5)
 
 
 def test_paper_preset_adds_nothing_beyond_the_paper():

@@ -46,6 +46,9 @@ class Transition:
     next_actions: np.ndarray  # (N,) int64
     terminated: np.ndarray  # (N,) bool
     next_allowed: np.ndarray | None = None  # (N, 4) bool
+    #: Each row's bootstrap discount: ``gamma ** m`` for an m-step return
+    #: (``nstep.py``); None: the learner's discount, a one-step transition.
+    discounts: np.ndarray | None = None  # (N,) float
 
 
 class Learner(Protocol):

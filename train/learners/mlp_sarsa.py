@@ -5,7 +5,8 @@ of 64 drawn from a replay buffer of the last 10,000 transitions, by the
 on-policy SARSA target ``r + gamma * Q_target(s', a')`` where ``a'`` is the
 action the behaviour policy actually took next (stored with the transition).
 Bootstrapping from that action rather than ``max_a`` is what makes it SARSA
-and not DQN. The loss is the mean squared TD error (Section II-B); a target
+and not DQN; with ``n_step`` above 1 the stored ``r`` is the discounted sum
+of that many rewards and ``s'``, ``a'`` those after them (``nstep.py``). The loss is the mean squared TD error (Section II-B); a target
 network copied every ``target_update_every`` gradient steps keeps the
 bootstrap from chasing itself.
 
@@ -42,21 +43,25 @@ if TYPE_CHECKING:
 
 
 class ReplayBuffer:
-    """A ring buffer of SARSA transitions (s, a, r, s', a', terminated) as numpy arrays."""
+    """A ring buffer of SARSA transitions (s, a, r, s', a', terminated, bootstrap discount)
+    as numpy arrays; ``discount`` is that of one-step transitions."""
 
-    def __init__(self, capacity: int) -> None:
+    def __init__(self, capacity: int, discount: float) -> None:
         self.capacity = capacity
+        self.discount = discount
         self.obs = np.zeros((capacity, NUM_SENSORS), dtype=np.float32)
         self.actions = np.zeros(capacity, dtype=np.int64)
         self.rewards = np.zeros(capacity, dtype=np.float32)
         self.next_obs = np.zeros((capacity, NUM_SENSORS), dtype=np.float32)
         self.next_actions = np.zeros(capacity, dtype=np.int64)
         self.terminated = np.zeros(capacity, dtype=np.float32)
+        self.discounts = np.zeros(capacity, dtype=np.float32)
         self.size = 0
         self.pos = 0
 
     def _fields(self) -> tuple[str, ...]:
-        return ("obs", "actions", "rewards", "next_obs", "next_actions", "terminated")
+        return ("obs", "actions", "rewards", "next_obs", "next_actions", "terminated",
+                "discounts")  # fmt: skip
 
     def add(self, t: Transition) -> None:
         """Append a batch, overwriting the oldest transitions once full."""
@@ -68,6 +73,7 @@ class ReplayBuffer:
         self.next_obs[idx] = t.next_features
         self.next_actions[idx] = t.next_actions
         self.terminated[idx] = t.terminated
+        self.discounts[idx] = self.discount if t.discounts is None else t.discounts
         self.pos = int((self.pos + n) % self.capacity)
         self.size = min(self.capacity, self.size + n)
 
@@ -81,6 +87,7 @@ class ReplayBuffer:
             self.next_obs[idx],
             self.next_actions[idx],
             self.terminated[idx] > 0.5,
+            discounts=self.discounts[idx],
         )
 
     def state_dict(self) -> dict:
@@ -97,6 +104,9 @@ class ReplayBuffer:
         if n > self.capacity:
             raise ValueError(f"replay buffer holds {n} > capacity {self.capacity}")
         for k in self._fields():
+            if k == "discounts" and k not in state:  # saved before n-step returns: one step
+                self.discounts[:n] = self.discount
+                continue
             getattr(self, k)[:n] = state[k].numpy()
         self.size = n
         self.pos = int(state["pos"]) % self.capacity
@@ -107,16 +117,15 @@ def _take(t: Transition, idx: np.ndarray) -> Transition:
     return Transition(
         t.features[idx], t.actions[idx], t.rewards[idx], t.next_features[idx],
         t.next_actions[idx], t.terminated[idx],
+        discounts=None if t.discounts is None else t.discounts[idx],
     )  # fmt: skip
 
 
 def _concat(a: Transition, b: Transition) -> Transition:
-    """Two batches as one."""
-    return Transition(*(np.concatenate([x, y]) for x, y in zip(
-        (a.features, a.actions, a.rewards, a.next_features, a.next_actions, a.terminated),
-        (b.features, b.actions, b.rewards, b.next_features, b.next_actions, b.terminated),
-        strict=True,
-    )))  # fmt: skip
+    """Two sampled batches (discounts set) as one."""
+    fields = ("features", "actions", "rewards", "next_features", "next_actions", "terminated")
+    joined = {k: np.concatenate([getattr(a, k), getattr(b, k)]) for k in fields}
+    return Transition(**joined, discounts=np.concatenate([a.discounts, b.discounts]))
 
 
 def _numpy_views(net: QNetwork) -> tuple[np.ndarray, ...]:
@@ -180,9 +189,9 @@ class MlpSarsaLearner:
         self.target_net = copy.deepcopy(self.net).eval()
         # The fused CPU kernel is 2-3x faster than the default for these small tensors.
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=hp.learning_rate, fused=True)
-        self.buffer = ReplayBuffer(hp.buffer_size)
+        self.buffer = ReplayBuffer(hp.buffer_size, hp.discount)
         #: Crash transitions apart: rare, and the only ones that teach what -500 is.
-        self.crashes = ReplayBuffer(hp.crash_buffer_size)
+        self.crashes = ReplayBuffer(hp.crash_buffer_size, hp.discount)
         self._views = _numpy_views(self.net)
         self._target_views = _numpy_views(self.target_net)
         self.vector_steps = 0
@@ -209,10 +218,12 @@ class MlpSarsaLearner:
         return q.argmax(axis=1) if allowed is None else shielded_greedy(q, allowed)
 
     def td_targets(self, batch: Transition) -> torch.Tensor:
-        """SARSA targets ``r + gamma * Q_target(s', a')`` (no bootstrap after a crash)."""
+        """SARSA targets ``r + gamma * Q_target(s', a')`` (no bootstrap after a crash), with
+        ``batch.discounts`` for ``gamma`` where set (n-step returns)."""
         q_next = _numpy_q(self._target_views, batch.next_features)
         bootstrap = q_next[np.arange(len(batch.next_actions)), batch.next_actions]
-        target = batch.rewards + self.hp.discount * np.where(batch.terminated, 0.0, bootstrap)
+        gamma = self.hp.discount if batch.discounts is None else batch.discounts
+        target = batch.rewards + gamma * np.where(batch.terminated, 0.0, bootstrap)
         return torch.from_numpy(target.astype(np.float32))
 
     def gradient_step(self, batch: Transition) -> float:

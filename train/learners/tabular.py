@@ -8,6 +8,9 @@ the table the car stores). Both learners share everything but the TD target:
   behaviour policy actually takes in ``s'``;
 - Q-learning (off-policy): ``r + gamma * max_a Q(s', a)``.
 
+With ``n_step`` above 1, ``r`` is the discounted sum of
+that many rewards and ``s'`` the state after them (``nstep.py``).
+
 Updates are vectorised over the batch of parallel episodes. Several rows may
 hit the same (state, action) in one step; applying ``alpha`` to each by
 ``np.add.at`` would overshoot (32 duplicates move the entry 3.2x the TD
@@ -50,7 +53,7 @@ def td_targets(
     q_table: np.ndarray, t: Transition, discount: float, *, on_policy: bool
 ) -> np.ndarray:
     """TD targets of a batch: SARSA's ``Q(s', a')`` or Q-learning's ``max_a Q(s', a)`` over the
-    actions the shield allows in s'."""
+    actions the shield allows in s', discounted by ``t.discounts`` where set (n-step)."""
     q_next = q_table[t.next_features]
     if on_policy:
         bootstrap = q_next[np.arange(len(t.next_actions)), t.next_actions]
@@ -58,7 +61,8 @@ def td_targets(
         bootstrap = q_next.max(axis=1)
     else:
         bootstrap = np.where(t.next_allowed, q_next, -np.inf).max(axis=1)  # STOP: always allowed
-    return t.rewards + discount * np.where(t.terminated, 0.0, bootstrap)
+    gamma = discount if t.discounts is None else t.discounts
+    return t.rewards + gamma * np.where(t.terminated, 0.0, bootstrap)
 
 
 def check_q_table(path: Path, q_table: np.ndarray, bin_edges: np.ndarray) -> np.ndarray:
