@@ -3,11 +3,11 @@
 Where things live:
 
 - ``config.py``: typed hyperparameters and presets. Tabular: learning rate
-  0.1, discount 0.9 (paper, Algorithm 1); bin edges (0.3, 0.8, 1.6) m, so 4
-  bins per sensor and 4**7 = 16,384 states (the table the car stores);
-  epsilon 0.05 -> 0 linearly over the first 300 episodes. MLP-SARSA: 7 ->
-  256 ReLU -> 4, minibatch 64, replay 10,000 (Table 2), Adam 3e-4 annealed
-  linearly to 5% over the run, discount 0.9, 64 parallel episodes, epsilon
+  0.1, discount 0.9 (paper, Algorithm 1), 3-step returns; bin edges (0.3,
+  1.0, 2.5) m, so 4 bins per sensor and 4**7 = 16,384 states (the table the
+  car stores); epsilon 0.05 -> 0 linearly over the first 300 episodes.
+  MLP-SARSA: 7 -> 256 ReLU -> 4, minibatch 64, replay 10,000 (Table 2), Adam
+  3e-4 annealed linearly to 5% over the run, discount 0.99, 64 parallel episodes, epsilon
   0.1 -> 0 over 500 episodes; ``--preset paper`` uses Table 2's literal
   learning rate 0.9 and discount 0.1, which look swapped.
 - ``learners/``: the registry (``learner_spec(algo)``: class, hyperparameters,

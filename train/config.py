@@ -24,6 +24,7 @@ from echodrive.train.reward import (  # noqa: F401  (re-exported: the presets' p
     DRIVING_REWARD,
     FRONT_SENSORS,
     PAPER_REWARD,
+    TABULAR_REWARD,
     RewardShaping,
 )
 
@@ -68,10 +69,16 @@ class EpsilonSchedule:
 
 
 #: Tabular bin edges [m] from the car's body: "danger" below 0.3 m (one 0.28 m
-#: step of FORWARD from contact), "near" below 0.8 m (about three steps),
-#: "mid" below 1.6 m, "far" beyond. Measured: this split learned faster than
-#: the shared default (0.5, 1.0, 2.0) in 3,000-episode SARSA runs.
-TABULAR_BIN_EDGES_M: tuple[float, ...] = (0.3, 0.8, 1.6)
+#: step of FORWARD from contact), "near" below 1.0 m, "mid" below 2.5 m, "far"
+#: beyond. A car facing a wall must start its turn (2.3 m radius) about 2.5 m
+#: before it, so the last edge sits there: with 1.6 m every wall farther than
+#: that looked the same. Measured with ``TABULAR_REWARD`` (6,000 episodes,
+#: seeds 0-2, 64 drives of at most 30,000 steps): km per collision or stall
+#: 0.32 / 0.41 (SARSA / Q-learning) against 0.12 / 0.14 with (0.3, 0.8, 1.6);
+#: (0.3, 1.2, 2.8) made 0.32 / 0.24, (0.4, 1.2, 2.6) 0.18 / 0.19.
+TABULAR_BIN_EDGES_M: tuple[float, ...] = (0.3, 1.0, 2.5)
+#: The paper gives no bin edges; ``--preset paper`` keeps the ones it has always had.
+PAPER_BIN_EDGES_M: tuple[float, ...] = (0.3, 0.8, 1.6)
 #: Tabular exploration: the zero-initialised table already explores by crash
 #: penalties, and every exploratory crash costs F1, so epsilon starts small.
 TABULAR_EPSILON = EpsilonSchedule(start=0.05, end=0.0, decay_episodes=300)
@@ -87,10 +94,11 @@ class TabularHyperparameters:
     num_envs: int = 128  # parallel episodes in the vector env
     #: Bin edges [m]; (len + 1) ** 7 states (4 bins -> 16,384 table rows).
     bin_edges_m: tuple[float, ...] = TABULAR_BIN_EDGES_M
-    reward: RewardShaping = DRIVING_REWARD
+    reward: RewardShaping = TABULAR_REWARD
     #: Steps of reward in each TD target before it bootstraps (``learners/nstep.py``);
-    #: 1: Algorithm 1's one-step update.
-    n_step: int = 1
+    #: 1 is Algorithm 1's one-step update. Measured as for the bin edges: SARSA
+    #: 0.32 -> 0.42 km per collision or stall with 3, Q-learning 0.41 -> 0.39.
+    n_step: int = 3
     #: Initial Q of FORWARD, LEFT and RIGHT; STOP starts at 0 (see ``INITIAL_Q_MOVE``).
     initial_q_move: float = 0.0  # [reward units]
     #: The safety shield's margin (``deploy/shield.py``); None turns the geometric shield off.
@@ -220,11 +228,14 @@ class MlpHyperparameters:
         """``config.json`` holds nothing of MLP-SARSA's outside ``hyperparameters``."""
 
 
-#: Preset name -> hyperparameters. The tabular learners use Algorithm 1's
-#: values under both presets; ``paper`` drops the reward shaping and the safety shield.
+#: Preset name -> hyperparameters. The tabular learners use Algorithm 1's learning
+#: rate and discount under both presets; ``paper`` drops the reward shaping, the safety shield
+#: and the n-step returns, and keeps the bin edges it has always had.
 TABULAR_PRESETS: dict[str, TabularHyperparameters] = {
     "default": TabularHyperparameters(),
-    "paper": TabularHyperparameters(reward=PAPER_REWARD, shield_margin_m=None),
+    "paper": TabularHyperparameters(
+        reward=PAPER_REWARD, shield_margin_m=None, n_step=1, bin_edges_m=PAPER_BIN_EDGES_M
+    ),
 }
 MLP_PRESETS: dict[str, MlpHyperparameters] = {
     "default": MlpHyperparameters(),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -302,12 +304,14 @@ def test_crashes_are_kept_apart_and_drawn_at_their_share_of_each_minibatch():
 
 
 def test_default_preset_shapes_for_driving_and_paper_preset_does_not():
-    from echodrive.train.config import DRIVING_REWARD, PAPER_REWARD
+    from echodrive.train.config import DRIVING_REWARD, PAPER_REWARD, TABULAR_REWARD
 
     for algo in ALGOS:
         spec = learner_spec(algo)
-        assert spec.default_hyperparameters("default").reward == DRIVING_REWARD
+        driving = TABULAR_REWARD if spec.tabular else DRIVING_REWARD
+        assert spec.default_hyperparameters("default").reward == driving
         assert spec.default_hyperparameters("paper").reward == PAPER_REWARD
+    assert dataclasses.replace(TABULAR_REWARD, blocked=0.0) == DRIVING_REWARD
     # FORWARD along a lane (0.278 m a step) earns more than standing still, which earns nothing.
     shaped = DRIVING_REWARD.shaped(np.array([5.0, 5.0]), np.array([10 / 36, 0.0]), None)
     assert shaped[0] == pytest.approx(10.0) and shaped[1] == 0.0

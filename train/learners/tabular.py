@@ -8,7 +8,7 @@ the table the car stores). Both learners share everything but the TD target:
   behaviour policy actually takes in ``s'``;
 - Q-learning (off-policy): ``r + gamma * max_a Q(s', a)``.
 
-With ``n_step`` above 1, ``r`` is the discounted sum of
+With ``n_step`` above 1 (the default is 3), ``r`` is the discounted sum of
 that many rewards and ``s'`` the state after them (``nstep.py``).
 
 Updates are vectorised over the batch of parallel episodes. Several rows may
