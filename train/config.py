@@ -1,7 +1,7 @@
 """Typed training settings: the epsilon schedule and each learner's hyperparameters.
 
-The tabular defaults are the paper's Algorithm 1 (learning rate 0.1, discount
-0.9). Table 2 lists learning rate 0.9 and discount 0.1 for MLP-SARSA; those are
+The tabular defaults take the paper's Algorithm 1 learning rate 0.1 and a
+discount of 0.95 (Algorithm 1: 0.9; ``--preset paper`` keeps it). Table 2 lists learning rate 0.9 and discount 0.1 for MLP-SARSA; those are
 almost surely swapped (a discount of 0.1 looks barely one step ahead, and a
 step size of 0.9 diverges with any gradient optimiser), so the ``paper``
 preset (``MLP_PRESETS``) reproduces them literally and the default uses
@@ -89,7 +89,11 @@ class TabularHyperparameters:
     """Q-learning and SARSA on a discretised state (paper, Algorithm 1)."""
 
     learning_rate: float = 0.1  # paper, Algorithm 1
-    discount: float = 0.9  # paper, Algorithm 1
+    #: Algorithm 1 has 0.9. Measured with the other defaults (6,000 episodes, seeds
+    #: 0-2, km per collision or stall as for the bin edges): 0.95 made 0.59 / 0.46
+    #: (SARSA / Q-learning) against 0.42 / 0.39, F1 with progress 0.72 / 0.69
+    #: against 0.68 / 0.63; learning rate 0.2 made 0.32 / 0.32.
+    discount: float = 0.95
     epsilon: EpsilonSchedule = TABULAR_EPSILON
     num_envs: int = 128  # parallel episodes in the vector env
     #: Bin edges [m]; (len + 1) ** 7 states (4 bins -> 16,384 table rows).
@@ -147,8 +151,8 @@ class MlpHyperparameters:
     #: 0.99 against 0.9 (seed 0, urban, held-out drives) made a median 0.83 km
     #: of collision-free progress against 0.35 km over 6,000 episodes and
     #: 0.71 km against 0.62 km over 17,500, at 0.35 against 0.47 collisions per
-    #: km. (The tabular learners keep Algorithm 1's 0.9: at 0.99 SARSA learned
-    #: to park.)
+    #: km. (The tabular learners take 0.95: at 0.99, before the stall cost,
+    #: SARSA learned to park.)
     discount: float = 0.99
     epsilon: EpsilonSchedule = EpsilonSchedule(start=0.1, end=0.0, decay_episodes=500)
     #: Parallel episodes; with one gradient step per vector step, 64 ran ~2.5x
@@ -234,7 +238,8 @@ class MlpHyperparameters:
 TABULAR_PRESETS: dict[str, TabularHyperparameters] = {
     "default": TabularHyperparameters(),
     "paper": TabularHyperparameters(
-        reward=PAPER_REWARD, shield_margin_m=None, n_step=1, bin_edges_m=PAPER_BIN_EDGES_M
+        discount=0.9, reward=PAPER_REWARD, shield_margin_m=None, n_step=1,
+        bin_edges_m=PAPER_BIN_EDGES_M,
     ),
 }
 MLP_PRESETS: dict[str, MlpHyperparameters] = {

@@ -116,8 +116,8 @@ PAPER_REWARD = RewardShaping()
 DRIVING_REWARD = RewardShaping(progress_per_m=36.0, step=-5.0, stall_steps=30, stall_cost=-100.0)
 #: The tabular reward: ``DRIVING_REWARD`` and -20 for every step that ends where
 #: the shield allows only STOP, so that driving up to a wall (after which the
-#: car can never move) costs -200 over the horizon of the tables' discount of
-#: 0.9 (-20 / (1 - 0.9)) on top of the stall cost. Measured (6,000 episodes,
+#: car can never move) costs -400 over the horizon of the tables' discount of
+#: 0.95 (-20 / (1 - 0.95)) on top of the stall cost. Measured (discount 0.9, 6,000 episodes,
 #: seeds 0-2, with ``config.TABULAR_BIN_EDGES_M``): F1 with progress 0.61-0.71
 #: (SARSA) and 0.63-0.66 (Q-learning) against 0.42-0.45 and 0.41-0.44 with
 #: neither; -10 and -40 did no better.

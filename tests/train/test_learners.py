@@ -59,11 +59,12 @@ def test_no_bootstrap_after_a_crash(table):
 
 
 def test_tabular_update_moves_by_the_learning_rate():
-    learner = TabularLearner("sarsa", TabularHyperparameters())
+    hp = TabularHyperparameters(discount=0.9)
+    learner = TabularLearner("sarsa", hp)
     learner.q_table[7] = [0.0, 0.0, 0.0, 20.0]
     learner.update(_one(3, Action.STOP, 5.0, 7, Action.RIGHT, False))
     assert learner.q_table[3, Action.STOP] == pytest.approx(0.1 * (5.0 + 0.9 * 20.0))
-    q = TabularLearner("q-learning", TabularHyperparameters())
+    q = TabularLearner("q-learning", hp)
     q.q_table[7] = [30.0, 0.0, 0.0, 20.0]
     q.update(_one(3, Action.STOP, 5.0, 7, Action.RIGHT, False))
     assert q.q_table[3, Action.STOP] == pytest.approx(0.1 * (5.0 + 0.9 * 30.0))
