@@ -126,9 +126,10 @@ def test_a_smaller_turn_margin_lowers_only_the_turns_rows():
         assert tight[Action.LEFT, 3] == pytest.approx(table[Action.LEFT, 3] - 0.10, abs=2e-3)
 
 
-def test_training_transitions_obey_the_shield():
-    """Random behaviour in urban: every stored a and a' is one the shield allows, and where it
-    allows only STOP, STOP is what was stored."""
+def _random_behaviour(reward: RewardShaping, rng_seed: int):
+    """300 vector steps of 16 uniformly exploring MLP-SARSA cars in urban (no gradient
+    steps: only what the loop stores matters); returns the shield and every transition
+    the learner was given."""
     from echodrive.sim import UrbanVectorEnv
     from echodrive.train.loop import _Run, _Stepper, forward_step_m
     from echodrive.train.metrics import Readings
@@ -137,10 +138,11 @@ def test_training_transitions_obey_the_shield():
         MlpHyperparameters(),
         num_envs=16,
         epsilon=EpsilonSchedule(start=1.0, end=1.0, decay_episodes=0),
-        learning_starts=10**9,  # no gradient steps: only what the loop stores matters here
+        learning_starts=10**9,
+        reward=reward,
     )
     shield = shield_for(hp, "urban")
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(rng_seed)
     learner = learner_spec("mlp-sarsa").make(hp, rng, 0)
     seen: list[Transition] = []
     real_update = learner.update
@@ -158,6 +160,13 @@ def test_training_transitions_obey_the_shield():
             stepper.step(budget=10**9)
     finally:
         env.close()
+    return shield, seen
+
+
+def test_training_transitions_obey_the_shield():
+    """Random behaviour in urban: every stored a and a' is one the shield allows, and where it
+    allows only STOP, STOP is what was stored."""
+    shield, seen = _random_behaviour(RewardShaping(), rng_seed=0)
     feats = np.concatenate([t.features for t in seen])  # MLP-SARSA's features are the ranges
     actions = np.concatenate([t.actions for t in seen])
     next_feats = np.concatenate([t.next_features for t in seen])
@@ -176,36 +185,7 @@ def test_training_transitions_obey_the_shield():
 
 def test_training_charges_the_blocked_cost_where_the_shield_allows_only_stop():
     """``reward.blocked`` falls on exactly the steps that end where only STOP is allowed."""
-    from echodrive.sim import UrbanVectorEnv
-    from echodrive.train.loop import _Run, _Stepper, forward_step_m
-    from echodrive.train.metrics import Readings
-
-    hp = dataclasses.replace(
-        MlpHyperparameters(),
-        num_envs=16,
-        epsilon=EpsilonSchedule(start=1.0, end=1.0, decay_episodes=0),
-        learning_starts=10**9,
-        reward=RewardShaping(blocked=-50.0),
-    )
-    shield = shield_for(hp, "urban")
-    rng = np.random.default_rng(3)
-    learner = learner_spec("mlp-sarsa").make(hp, rng, 0)
-    seen: list[Transition] = []
-    real_update = learner.update
-
-    def record(t: Transition) -> float | None:
-        seen.append(Transition(*(np.array(v, copy=True) for v in vars(t).values())))
-        return real_update(t)
-
-    learner.update = record
-    env = UrbanVectorEnv(hp.num_envs, "urban", max_steps=40, autoreset_mode="same_step")
-    try:
-        run = _Run(Readings(forward_step_m("urban")), 0, 0)
-        stepper = _Stepper(env, learner, hp, shield, rng, run, 7)
-        for _ in range(300):
-            stepper.step(budget=10**9)
-    finally:
-        env.close()
+    shield, seen = _random_behaviour(RewardShaping(blocked=-50.0), rng_seed=3)
     rewards = np.concatenate([t.rewards for t in seen])
     crashed = np.concatenate([t.terminated for t in seen])
     next_feats = np.concatenate([t.next_features for t in seen])

@@ -22,6 +22,8 @@ checkpoints: a resumed run starts fresh episodes, which they do not belong to.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from echodrive.train.learners.base import Transition
@@ -57,11 +59,8 @@ class NStepReturns:
         self._pending = np.where(ended, 0, np.minimum(self._pending, self.n - 1))
         if not out:
             return None
-        return Transition(*(np.concatenate(parts) for parts in zip(
-            *((o.features, o.actions, o.rewards, o.next_features, o.next_actions, o.terminated,
-               o.next_allowed, o.discounts) for o in out),
-            strict=True,
-        )))  # fmt: skip
+        fields = [f.name for f in dataclasses.fields(Transition)]
+        return Transition(*(np.concatenate([getattr(o, k) for o in out]) for k in fields))
 
 
 def _with_discounts(t: Transition, discounts: np.ndarray) -> Transition:
