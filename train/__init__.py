@@ -3,8 +3,8 @@
 Where things live:
 
 - ``config.py``: typed hyperparameters and presets. Tabular: learning rate
-  0.1 (paper, Algorithm 1), discount 0.95 (Algorithm 1: 0.9), 3-step returns; bin edges (0.3,
-  1.0, 2.5) m, so 4 bins per sensor and 4**7 = 16,384 states (the table the
+  0.1 (paper, Algorithm 1), discount 0.95 (Algorithm 1: 0.9), 3-step
+  returns; bin edges (0.3, 1.0, 2.5) m, so 4 bins per sensor and 4**7 = 16,384 states (the table the
   car stores); epsilon 0.05 -> 0 linearly over the first 300 episodes.
   MLP-SARSA: 7 -> 256 ReLU -> 4, minibatch 64, replay 10,000 (Table 2), Adam
   3e-4 annealed linearly to 5% over the run, discount 0.99, 64 parallel episodes, epsilon

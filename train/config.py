@@ -1,8 +1,9 @@
 """Typed training settings: the epsilon schedule and each learner's hyperparameters.
 
 The tabular defaults take the paper's Algorithm 1 learning rate 0.1 and a
-discount of 0.95 (Algorithm 1: 0.9; ``--preset paper`` keeps it). Table 2 lists learning rate 0.9 and discount 0.1 for MLP-SARSA; those are
-almost surely swapped (a discount of 0.1 looks barely one step ahead, and a
+discount of 0.95 (Algorithm 1: 0.9; ``--preset paper`` keeps it). Table 2
+lists learning rate 0.9 and discount 0.1 for MLP-SARSA; those are almost
+surely swapped (a discount of 0.1 looks barely one step ahead, and a
 step size of 0.9 diverges with any gradient optimiser), so the ``paper``
 preset (``MLP_PRESETS``) reproduces them literally and the default uses
 values that learn. Which class and presets an algorithm uses is its entry in
@@ -92,7 +93,8 @@ class TabularHyperparameters:
     #: Algorithm 1 has 0.9. Measured with the other defaults (6,000 episodes, seeds
     #: 0-2, km per collision or stall as for the bin edges): 0.95 made 0.59 / 0.46
     #: (SARSA / Q-learning) against 0.42 / 0.39, F1 with progress 0.72 / 0.69
-    #: against 0.68 / 0.63; learning rate 0.2 made 0.32 / 0.32.
+    #: against 0.68 / 0.63; 0.97 made 0.55 / 0.53 and 0.99 0.47 / 0.48; learning
+    #: rate 0.2 made 0.32 / 0.32.
     discount: float = 0.95
     epsilon: EpsilonSchedule = TABULAR_EPSILON
     num_envs: int = 128  # parallel episodes in the vector env
