@@ -22,11 +22,14 @@ from echodrive.deploy.bench import build_model
 from echodrive.deploy.model_format import ModelKind
 from echodrive.errors import EchodriveError
 from echodrive.firmware_bridge.device.announce import link_url
-from echodrive.firmware_bridge.device.process import read_announcement, stop_process
+from echodrive.firmware_bridge.device.process import (
+    STARTUP_TIMEOUT_S,
+    read_announcement,
+    stop_process,
+)
 from echodrive.firmware_bridge.wire import DEFAULT_BAUD
 
 LOOP_STEPS = 5000  # commands per benchmark run
-ANNOUNCE_TIMEOUT_S = 60.0  # [s] for the emulator to print its port (numba may compile)
 RUN_TIMEOUT_S = 120.0  # [s] for the runtime to finish its steps
 TELEMETRY_RECORDS = 20_000  # records timed for the telemetry writer's cost
 
@@ -79,7 +82,7 @@ def run_loop_bench(model_path: str | None, *, steps: int = LOOP_STEPS) -> dict:
             env={**os.environ, "SDL_VIDEODRIVER": "dummy"},
         )
         try:
-            url = link_url(read_announcement(emu, ANNOUNCE_TIMEOUT_S), DEFAULT_BAUD)
+            url = link_url(read_announcement(emu, STARTUP_TIMEOUT_S), DEFAULT_BAUD)
             summary_path = folder / "run-summary.json"
             launched_s = time.monotonic()
             done = subprocess.run(

@@ -19,6 +19,12 @@ from echodrive.testing.models import train_and_export
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 
+def pytest_sessionstart(session):
+    from echodrive.testing.warmup import warm_sim_kernels
+
+    warm_sim_kernels()
+
+
 def pytest_addoption(parser):
     parser.addoption("--link", default=None, help="run the HIL loop against this real link URL")
 

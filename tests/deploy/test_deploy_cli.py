@@ -30,7 +30,11 @@ from echodrive.deploy.runtime import ControlLoop, RunLimits, StopReason
 from echodrive.deploy.telemetry import read_telemetry
 from echodrive.errors import EchodriveError
 from echodrive.firmware_bridge.device.announce import link_url
-from echodrive.firmware_bridge.device.process import read_announcement, stop_process
+from echodrive.firmware_bridge.device.process import (
+    STARTUP_TIMEOUT_S,
+    read_announcement,
+    stop_process,
+)
 from echodrive.layout import Action
 from echodrive.testing.cli import cli_env, run_cli
 
@@ -57,7 +61,7 @@ def emulator(tmp_path: Path, *args: str):
         )
     try:
         try:
-            line = read_announcement(proc, PROC_TIMEOUT_S)
+            line = read_announcement(proc, STARTUP_TIMEOUT_S)
         except EchodriveError as exc:
             raise AssertionError(f"{exc}\n{log_path.read_text()[-3000:]}") from None
         yield link_url(line), summary
