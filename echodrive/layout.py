@@ -38,6 +38,29 @@ class Action(enum.IntEnum):
 ACTION_NAMES: tuple[str, ...] = tuple(a.name for a in Action)
 
 
+class Motion(enum.IntEnum):
+    """Every motion a MOTOR_COMMAND can ask for: the wire's action codes.
+
+    The first four are the policy's :class:`Action` values. The car's motors
+    are driven differentially with signed duties, so it can also turn on the
+    spot and back up: the recovery manoeuvres (``echodrive.deploy.recovery``)
+    use those when the policy is stuck. MANUAL carries duties a person chose
+    (the car's live page); it has no default duty.
+    """
+
+    FORWARD = 0
+    STOP = 1
+    LEFT = 2
+    RIGHT = 3
+    SPIN_LEFT = 4  # turn on the spot, counter-clockwise
+    SPIN_RIGHT = 5  # turn on the spot, clockwise
+    REVERSE = 6  # straight back, slowly: no sensor looks behind the car
+    MANUAL = 7  # duties from a person, any signs
+
+
+MANOEUVRES: tuple[Motion, ...] = (Motion.SPIN_LEFT, Motion.SPIN_RIGHT, Motion.REVERSE)
+
+
 def sensor_layout() -> dict:
     """The layout as a JSON-ready dict, embedded in every exported model."""
     return {
@@ -66,4 +89,15 @@ DEFAULT_DUTY_PERMILLE: tuple[tuple[int, int], ...] = (
     (0, 0),  # STOP
     (300, 700),  # LEFT
     (700, 300),  # RIGHT
+)
+
+#: Default duty [permille] of every Motion with one, (left, right), indexed by
+#: Motion: the four actions', then the manoeuvres'. SPIN_LEFT and SPIN_RIGHT
+#: turn on the spot at the simulator's turn rate; REVERSE backs up at 0.5 m/s
+#: (the drive model: ``echodrive.drive``).
+DEFAULT_MOTION_DUTY_PERMILLE: tuple[tuple[int, int], ...] = (
+    *DEFAULT_DUTY_PERMILLE,
+    (-200, 200),  # SPIN_LEFT
+    (200, -200),  # SPIN_RIGHT
+    (-90, -90),  # REVERSE
 )
