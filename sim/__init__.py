@@ -6,7 +6,8 @@ Public API (see the modules for details):
   ``DEFAULT_SCENARIO`` (``"urban"``) is the paper's Figure 1.
 - ``UrbanEnv``: a Gymnasium ``Env``; ``step(action)`` and ``step_twist(v, omega)``.
 - ``UrbanVectorEnv``: the native numpy-vectorised batch with autoreset.
-- ``ACTION_TWIST``: ``(4, 2)`` array of (speed [m/s], turn rate [rad/s]) per action.
+- ``ACTION_TWIST``: ``(7, 2)`` array of (speed [m/s], turn rate [rad/s]) per ``Motion``
+  with a default duty: the four actions, then the manoeuvres (``echodrive.drive``).
 - ``Collision``, ``Outcome``, ``outcome_of``, ``f1_score``: how episodes end
   and the paper's F1 (``outcomes.py``).
 

@@ -41,8 +41,9 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
+from echodrive.drive import DriveModel
 from echodrive.errors import ConfigError, InvalidActionError
-from echodrive.layout import NO_ECHO_M, NUM_SENSORS, RANGE_MIN_M, Action
+from echodrive.layout import MANOEUVRES, NO_ECHO_M, NUM_SENSORS, RANGE_MIN_M, Action
 from echodrive.sim.outcomes import Collision
 from echodrive.sim.physics import (
     AUTORESET_DISABLED,
@@ -59,13 +60,15 @@ _PARALLEL_FROM = 16  # envs: below this the serial driver's lower call overhead 
 
 
 def action_twist(cfg: ScenarioConfig) -> np.ndarray:
-    """(speed [m/s], turn rate [rad/s]) of each action, rows in ``Action`` order."""
-    v, w = cfg.ego_speed_mps, cfg.turn_rate_radps
-    twist = np.zeros((len(Action), 2))
-    twist[Action.FORWARD] = (v, 0.0)
-    twist[Action.STOP] = (0.0, 0.0)
-    twist[Action.LEFT] = (v, w)  # counter-clockwise
-    twist[Action.RIGHT] = (v, -w)
+    """(speed [m/s], turn rate [rad/s]) of every Motion with a default duty, rows in ``Motion``
+    order: the four Actions, then the manoeuvres (turn on the spot, reverse).
+
+    The rows come from the car's drive model (``echodrive.drive``) at the scenario's
+    speed and turn rate, the model the device emulator drives by, so a motion
+    commanded on the wire moves the simulated car exactly as an action does here.
+    """
+    drive = DriveModel.for_car(cfg.ego_speed_mps, cfg.turn_rate_radps)
+    twist = np.array(drive.motion_twists(), dtype=np.float64)
     twist.setflags(write=False)
     return twist
 
@@ -77,20 +80,29 @@ def observation_space() -> spaces.Box:
     return spaces.Box(RANGE_MIN_M, NO_ECHO_M, shape=(NUM_SENSORS,), dtype=np.float32)
 
 
-def _check_action(action: Any) -> int:
-    """The action as an int, or InvalidActionError naming the value."""
+def _action_names(count: int) -> str:
+    """``"0=FORWARD, 1=STOP, 2=LEFT or 3=RIGHT"`` (and the manoeuvres when ``count`` is 7)."""
+    names = [f"{a.value}={a.name}" for a in (*Action, *MANOEUVRES)][:count]
+    return ", ".join(names[:-1]) + " or " + names[-1]
+
+
+def _check_action(action: Any, count: int) -> int:
+    """The action as an int in ``0..count-1``, or InvalidActionError naming the value."""
     if isinstance(action, np.ndarray) and action.shape == ():
         action = action.item()
     if isinstance(action, (bool, np.bool_)) or not isinstance(action, (int, np.integer)):
         raise InvalidActionError(
             f"invalid action {action!r} ({type(action).__name__}): expected an integer "
-            "0=FORWARD, 1=STOP, 2=LEFT or 3=RIGHT"
+            + _action_names(count)
         )
-    if not 0 <= int(action) < len(Action):
-        raise InvalidActionError(
-            f"invalid action {action!r}: expected 0=FORWARD, 1=STOP, 2=LEFT or 3=RIGHT"
-        )
+    if not 0 <= int(action) < count:
+        raise InvalidActionError(f"invalid action {action!r}: expected {_action_names(count)}")
     return int(action)
+
+
+def action_count(manoeuvres: bool) -> int:
+    """Size of the action space: the paper's four actions, or those and the three manoeuvres."""
+    return len(Action) + (len(MANOEUVRES) if manoeuvres else 0)
 
 
 def _resolve(scenario: str | ScenarioConfig, max_steps: int | None) -> ScenarioConfig:
@@ -100,7 +112,12 @@ def _resolve(scenario: str | ScenarioConfig, max_steps: int | None) -> ScenarioC
 
 
 class UrbanEnv(gym.Env):
-    """The paper's urban scene with one ego car and seven HC-SR04 readings as observation."""
+    """The paper's urban scene with one ego car and seven HC-SR04 readings as observation.
+
+    The actions are the paper's four (``Action``); with ``manoeuvres=True`` also
+    the recovery manoeuvres ``Motion.SPIN_LEFT``, ``SPIN_RIGHT`` and ``REVERSE``
+    (4..6), which the real car makes with signed wheel duties.
+    """
 
     metadata: ClassVar[dict] = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
 
@@ -110,6 +127,7 @@ class UrbanEnv(gym.Env):
         *,
         max_steps: int | None = None,
         render_mode: str | None = None,
+        manoeuvres: bool = False,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ConfigError(
@@ -119,7 +137,7 @@ class UrbanEnv(gym.Env):
         self.render_mode = render_mode
         self.world = BatchWorld(self.scenario, 1, mode=AUTORESET_DISABLED, parallel=False)
         self.observation_space = observation_space()
-        self.action_space = spaces.Discrete(len(Action))
+        self.action_space = spaces.Discrete(action_count(manoeuvres))
         self.twist = action_twist(self.scenario)
         self._seeded = False
         self._last_collision = Collision.NONE
@@ -141,7 +159,7 @@ class UrbanEnv(gym.Env):
         return self.world.obs[0].copy(), self._info()
 
     def step(self, action):
-        a = _check_action(action)
+        a = _check_action(action, self.action_space.n)
         return self._step(self.twist[a, 0], self.twist[a, 1])
 
     def step_twist(self, v_mps: float, omega_radps: float):
@@ -200,7 +218,11 @@ class UrbanEnv(gym.Env):
 
 
 class UrbanVectorEnv(gym.vector.VectorEnv):
-    """N urban worlds stepped together by one compiled call, with autoreset."""
+    """N urban worlds stepped together by one compiled call, with autoreset.
+
+    ``manoeuvres=True`` widens the actions to the recovery manoeuvres, as for
+    :class:`UrbanEnv`.
+    """
 
     def __init__(
         self,
@@ -210,6 +232,7 @@ class UrbanVectorEnv(gym.vector.VectorEnv):
         max_steps: int | None = None,
         autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
+        manoeuvres: bool = False,
     ) -> None:
         if (
             isinstance(num_envs, bool)
@@ -231,7 +254,7 @@ class UrbanVectorEnv(gym.vector.VectorEnv):
             self.scenario, self.num_envs, mode=kernel_mode, parallel=self.num_envs >= _PARALLEL_FROM
         )
         self.single_observation_space = observation_space()
-        self.single_action_space = spaces.Discrete(len(Action))
+        self.single_action_space = spaces.Discrete(action_count(manoeuvres))
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.twist = action_twist(self.scenario)
@@ -271,11 +294,10 @@ class UrbanVectorEnv(gym.vector.VectorEnv):
                 f"actions must be an integer array of shape ({self.num_envs},), "
                 f"got {a.dtype} array of shape {a.shape}: {actions!r}"
             )
-        if a.size and (a.min() < 0 or a.max() >= len(Action)):
-            bad = a[(a < 0) | (a >= len(Action))][0]
-            raise InvalidActionError(
-                f"invalid action {bad!r}: expected 0=FORWARD, 1=STOP, 2=LEFT or 3=RIGHT"
-            )
+        count = self.single_action_space.n
+        if a.size and (a.min() < 0 or a.max() >= count):
+            bad = a[(a < 0) | (a >= count)][0]
+            raise InvalidActionError(f"invalid action {bad!r}: expected {_action_names(count)}")
         if not self._seeded:
             raise gym.error.ResetNeeded("call reset() before step()")
         w = self.world

@@ -14,8 +14,9 @@ import threading
 
 import numpy as np
 
+from echodrive.drive import DriveModel
 from echodrive.firmware_bridge.device.config import EmulatorConfig
-from echodrive.firmware_bridge.device.plant import DriveModel, warm_up_world
+from echodrive.firmware_bridge.device.plant import warm_up_world
 from echodrive.firmware_bridge.device.report import EpisodeRecord
 from echodrive.sim import UrbanEnv
 from echodrive.sim.outcomes import outcome_of
@@ -34,7 +35,8 @@ class DeviceWorld:
     def __init__(self, config: EmulatorConfig, render_mode: str | None = None) -> None:
         self.config = config
         self.env = UrbanEnv(config.scenario, max_steps=config.max_steps, render_mode=render_mode)
-        self.drive = DriveModel.calibrated(self.env.twist)
+        cfg = self.env.scenario
+        self.drive = DriveModel.for_car(cfg.ego_speed_mps, cfg.turn_rate_radps)
         warm_up_world(config.scenario, config.seed, self.drive)
         self.steps = 0  # world steps in all episodes
         self._step_budget = config.steps

@@ -1,4 +1,4 @@
-"""The device's plant: the drive model reproduces the sim's twist, the sweep model its readings."""
+"""The device's plant: the sweep model reproduces the sim's readings on the wire."""
 
 from __future__ import annotations
 
@@ -10,50 +10,17 @@ from echodrive.firmware_bridge.device.plant import (
     FIRING_GROUPS,
     MIN_CROSSTALK_GAP_S,
     SLOT_S,
-    DriveModel,
     sweep_from_obs,
 )
 from echodrive.firmware_bridge.fields import MM_TO_M
 from echodrive.firmware_bridge.messages import NO_ECHO_MM, SensorFrame
-from echodrive.layout import DEFAULT_DUTY_PERMILLE, NO_ECHO_M, Action
-from echodrive.sim import ACTION_TWIST, CONTROL_PERIOD_S, UrbanEnv
+from echodrive.layout import NO_ECHO_M
+from echodrive.sim import CONTROL_PERIOD_S
 
 
 def to_metres(frame: SensorFrame) -> np.ndarray:
     """The runtime's conversion: float32(mm / 1000), no-echo -> NO_ECHO_M."""
     return np.array([MM_TO_M[mm] for mm in frame.ranges_mm], dtype=np.float32)
-
-
-def test_default_duties_give_the_sim_twist_bitwise():
-    model = DriveModel.calibrated(ACTION_TWIST)
-    for action in Action:
-        v, omega = model.twist(*DEFAULT_DUTY_PERMILLE[action])
-        want = ACTION_TWIST[action]
-        assert np.float64(v).tobytes() == np.float64(want[0]).tobytes(), action
-        assert np.float64(omega).tobytes() == np.float64(want[1]).tobytes(), action
-
-
-def test_other_duties_give_a_continuous_differential_twist():
-    model = DriveModel.calibrated(ACTION_TWIST)
-    v_ref, w_ref = ACTION_TWIST[Action.LEFT]
-    assert model.twist(400, 600) == pytest.approx((v_ref, w_ref / 2))
-    assert model.twist(1000, 1000) == pytest.approx((2 * v_ref, 0.0))
-    assert model.twist(-500, -500) == pytest.approx((-v_ref, 0.0))
-    assert model.twist(-200, 200) == pytest.approx((0.0, w_ref))
-
-
-def test_stepping_by_duty_follows_the_action_trajectory_exactly():
-    model = DriveModel.calibrated(ACTION_TWIST)
-    by_action, by_duty = UrbanEnv(), UrbanEnv()
-    _a, _ = by_action.reset(seed=5)
-    _b, _ = by_duty.reset(seed=5)
-    actions = np.random.default_rng(0).integers(0, 4, size=60)
-    for act in actions:
-        ra = by_action.step(int(act))
-        rb = by_duty.step_twist(*model.twist(*DEFAULT_DUTY_PERMILLE[act]))
-        assert ra[0].tobytes() == rb[0].tobytes() and ra[1:4] == rb[1:4]
-        if ra[2] or ra[3]:
-            break
 
 
 def test_every_sim_reading_survives_the_wire_bit_for_bit():
