@@ -2,8 +2,9 @@
 
 Every field has a default, so a car that matches the simulator needs no file
 at all. A file overrides only what differs on that car: motor trim and
-inversion, the duty per action, the watchdog and reconnect timing, the sensor
-angles the model must have been trained for. Unknown keys are errors, so a
+inversion, the duty per action and manoeuvre, the recovery's settings, the
+watchdog and reconnect timing, the sensor angles the model must have been
+trained for. Unknown keys are errors, so a
 typo never silently leaves a default in place. The schema is documented in
 docs/runtime.md and shown in full in deploy/car.example.toml.
 """
@@ -16,12 +17,14 @@ import sys
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+from echodrive.deploy.recovery import RecoveryConfig
 from echodrive.errors import ConfigError
 from echodrive.layout import (
-    DEFAULT_DUTY_PERMILLE,
+    DEFAULT_MOTION_DUTY_PERMILLE,
     NUM_SENSORS,
     SENSOR_ANGLES_DEG,
     Action,
+    Motion,
     sensor_layout,
 )
 
@@ -31,6 +34,8 @@ else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
 MAX_DUTY_PERMILLE = 1000  # [permille] full duty, the wire format's int16 limit
+#: The motions a car config gives duties for: every Motion but MANUAL.
+DUTY_MOTIONS: tuple[Motion, ...] = tuple(Motion)[: len(DEFAULT_MOTION_DUTY_PERMILLE)]
 TRIM_MIN = 0.5  # [-] smallest per-motor duty scale accepted
 TRIM_MAX = 1.5  # [-] largest per-motor duty scale accepted
 
@@ -80,25 +85,39 @@ class RuntimeTiming:
 class CarConfig:
     """Everything the runtime needs to know about one car.
 
-    ``duty_permille[a]`` is the (left, right) duty for ``Action(a)`` before
-    trim and inversion; the defaults are the ones the device emulator's drive
-    model is calibrated to (``echodrive.layout.DEFAULT_DUTY_PERMILLE``).
+    ``duty_permille[m]`` is the (left, right) duty for ``Motion(m)`` before
+    trim and inversion, for the four actions and the recovery manoeuvres; the
+    defaults drive as the simulator's car does (``echodrive.drive``). Four
+    pairs (the actions only) take the manoeuvres' defaults.
+
+    ``recovery`` switches the recovery manoeuvres on or off
+    (``deploy/recovery.py``); ``recovery_settings`` overrides some of the
+    settings the model brings (:attr:`RecoveryConfig.TUNABLE`).
     """
 
     name: str = "car"
     sensor_angles_deg: tuple[float, ...] = SENSOR_ANGLES_DEG  # [deg]
-    duty_permille: tuple[tuple[int, int], ...] = DEFAULT_DUTY_PERMILLE  # [permille]
+    duty_permille: tuple[tuple[int, int], ...] = DEFAULT_MOTION_DUTY_PERMILLE  # [permille]
     left: MotorConfig = field(default_factory=MotorConfig)
     right: MotorConfig = field(default_factory=MotorConfig)
     timing: RuntimeTiming = field(default_factory=RuntimeTiming)
+    recovery: bool = True
+    recovery_settings: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
+        if len(self.duty_permille) == len(Action):  # the actions only: manoeuvres' defaults
+            pairs = (*self.duty_permille, *DEFAULT_MOTION_DUTY_PERMILLE[len(Action) :])
+            object.__setattr__(self, "duty_permille", pairs)
         _check_config(self)
 
     @functools.cached_property
     def wire_duty_permille(self) -> tuple[tuple[int, int], ...]:
-        """(left, right) duty [permille] to put on the wire, per action: trimmed and inverted."""
+        """(left, right) duty [permille] to put on the wire, per Motion: trimmed and inverted."""
         return tuple((self.left.apply(lt), self.right.apply(rt)) for lt, rt in self.duty_permille)
+
+    def recovery_config(self, brought: RecoveryConfig) -> RecoveryConfig:
+        """The settings a model brought, with this car's overrides."""
+        return brought.overridden(**dict(self.recovery_settings))
 
     def expected_layout(self) -> dict:
         """The sensor layout a model must have to drive this car (for ``load_policy``)."""
@@ -118,17 +137,20 @@ def _check_config(cfg: CarConfig) -> None:
     for angle in cfg.sensor_angles_deg:
         if not -180.0 <= angle <= 180.0:
             raise ConfigError(f"sensors.angles_deg: {angle} is outside -180..180 deg")
-    if len(cfg.duty_permille) != len(Action):
+    if len(cfg.duty_permille) != len(DUTY_MOTIONS):
         raise ConfigError(
-            f"duty_permille: need one (left, right) pair for each of {len(Action)} actions"
+            f"duty_permille: need one (left, right) pair for each of the {len(Action)} actions "
+            f"and the {len(DUTY_MOTIONS) - len(Action)} manoeuvres"
         )
-    for action, pair in zip(Action, cfg.duty_permille, strict=True):
+    for motion, pair in zip(DUTY_MOTIONS, cfg.duty_permille, strict=True):
         for duty in pair:
             if not -MAX_DUTY_PERMILLE <= duty <= MAX_DUTY_PERMILLE:
                 raise ConfigError(
-                    f"duty_permille.{action.name.lower()}: {duty} is outside "
+                    f"duty_permille.{motion.name.lower()}: {duty} is outside "
                     f"-{MAX_DUTY_PERMILLE}..{MAX_DUTY_PERMILLE} permille"
                 )
+    # The settings' own checks, on a stand-in car (the model brings the real one).
+    RecoveryConfig(1.0, 0.1, 1.0, 1.0).overridden(**dict(cfg.recovery_settings))
     if cfg.duty_permille[Action.STOP] != (0, 0):
         raise ConfigError("duty_permille.stop: STOP must be [0, 0] so the watchdog really stops")
     for side, motor in (("left", cfg.left), ("right", cfg.right)):
@@ -189,7 +211,7 @@ def load_car_config(path: str | Path | None) -> CarConfig:
 
 def _from_dict(data: dict) -> CarConfig:
     """Build a CarConfig from parsed TOML, checking every key and type."""
-    _no_unknown(data, "", {"car", "sensors", "motors", "duty_permille", "runtime"})
+    _no_unknown(data, "", {"car", "sensors", "motors", "duty_permille", "runtime", "recovery"})
     kwargs: dict = {}
     car = _table(data, "car")
     _no_unknown(car, "car", {"name"})
@@ -212,13 +234,19 @@ def _from_dict(data: dict) -> CarConfig:
             inverted=_typed(motor.get("inverted", False), bool, f"motors.{side}.inverted"),
         )
     duty = _table(data, "duty_permille")
-    names = {a.name.lower(): a for a in Action}
+    names = {m.name.lower(): m for m in DUTY_MOTIONS}
     _no_unknown(duty, "duty_permille", set(names))
-    pairs = list(DEFAULT_DUTY_PERMILLE)
-    for name, action in names.items():
+    pairs = list(DEFAULT_MOTION_DUTY_PERMILLE)
+    for name, motion in names.items():
         if name in duty:
-            pairs[action] = _duty_pair(duty[name], f"duty_permille.{name}")
+            pairs[motion] = _duty_pair(duty[name], f"duty_permille.{name}")
     kwargs["duty_permille"] = tuple(pairs)
+    recovery = _table(data, "recovery")
+    _no_unknown(recovery, "recovery", {"enabled", *RecoveryConfig.TUNABLE})
+    kwargs["recovery"] = _typed(recovery.get("enabled", True), bool, "recovery.enabled")
+    kwargs["recovery_settings"] = tuple(
+        (k, _number(v, f"recovery.{k}")) for k, v in recovery.items() if k != "enabled"
+    )
     runtime = _table(data, "runtime")
     timing_names = {f.name for f in fields(RuntimeTiming)}
     _no_unknown(runtime, "runtime", timing_names)

@@ -79,6 +79,12 @@ def register(subparsers) -> None:
     run.add_argument("--max-steps", type=_positive_int, help="stop after N commands")
     run.add_argument("--duration", type=_positive_float, help="stop after S seconds")
     run.add_argument("--summary", help="write the run's figures as JSON here at exit (atomic)")
+    run.add_argument(
+        "--recovery",
+        choices=("on", "off"),
+        help="turn on the spot or back up when the policy is stuck, with the settings the "
+        "model brings and the car config's [recovery] (default: the car config's, on)",
+    )
     run.set_defaults(func=run_command)
 
     telemetry = subparsers.add_parser(
@@ -140,8 +146,11 @@ def _drive(args: argparse.Namespace, stop: threading.Event) -> int:
     if args.summary and not Path(args.summary).resolve().parent.is_dir():
         raise ConfigError(f"--summary {args.summary}: folder does not exist")
     policy = load_policy(args.model, expected_layout=car.expected_layout())
-    telemetry = _open_telemetry(args, car, policy.kind) if args.telemetry else None
-    loop = ControlLoop(policy, args.link, car, open_car_link, telemetry=telemetry)
+    recovery = _recovery(args, car, policy)
+    telemetry = _open_telemetry(args, car, policy.kind, recovery) if args.telemetry else None
+    loop = ControlLoop(
+        policy, args.link, car, open_car_link, telemetry=telemetry, recovery=recovery
+    )
     try:
         # A LinkError (no port, busy, permission) exits 2 with nothing driven; with
         # --wait-for-link a port that is not there yet is waited for instead.
@@ -220,7 +229,23 @@ def _check_visible_to_service(args: argparse.Namespace) -> None:
             )
 
 
-def _open_telemetry(args: argparse.Namespace, car, model_kind: str):
+def _recovery(args: argparse.Namespace, car, policy):
+    """The recovery's settings for this run, or None when it is off.
+
+    On unless ``--recovery off`` or the car config's ``[recovery] enabled =
+    false``; a model exported without recovery settings drives without it, as
+    it always did.
+    """
+    wanted = car.recovery if args.recovery is None else args.recovery == "on"
+    if not wanted:
+        return None
+    if policy.recovery is None:
+        log.info("%s brings no recovery settings: driving without recovery manoeuvres", args.model)
+        return None
+    return car.recovery_config(policy.recovery)
+
+
+def _open_telemetry(args: argparse.Namespace, car, model_kind: str, recovery):
     """The run's telemetry writer, its header saying what drove on which link."""
     from echodrive.deploy.telemetry import TelemetryWriter
 
@@ -232,6 +257,7 @@ def _open_telemetry(args: argparse.Namespace, car, model_kind: str):
         "car_config": None if args.config is None else str(args.config),
         "sensor_angles_deg": list(car.sensor_angles_deg),
         "wire_duty_permille": [list(d) for d in car.wire_duty_permille],
+        "recovery": None if recovery is None else recovery.to_json(),
     }
     timing = car.timing
     return TelemetryWriter(

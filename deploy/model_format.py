@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from echodrive.deploy.discretize import num_states, validate_edges
+from echodrive.deploy.recovery import RECOVERY_KEY, RecoveryConfig
 from echodrive.deploy.shield import (
     NUM_ACTIONS,
     check_distances,
@@ -152,11 +153,14 @@ def make_metadata(
     scenario: str,
     scenario_hash: str,
     shield: np.ndarray | None = None,
+    recovery: RecoveryConfig | None = None,
 ) -> dict[str, Any]:
-    """The metadata every exported model carries: format, layout, provenance, safety shield."""
+    """The metadata every exported model carries: format, layout, provenance, safety shield,
+    and the recovery manoeuvres' settings (``deploy/recovery.py``) where it has them."""
     table = np.zeros((NUM_ACTIONS, NUM_SENSORS), np.float32) if shield is None else shield
     from echodrive import __version__
 
+    extra = {} if recovery is None else {RECOVERY_KEY: recovery.to_json()}
     return {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
@@ -168,6 +172,7 @@ def make_metadata(
         "scenario_hash": scenario_hash,
         "echodrive_version": __version__,
         SHIELD_KEY: [[float(d) for d in row] for row in check_distances(table, "shield")],
+        **extra,
     }
 
 

@@ -47,6 +47,7 @@ from echodrive.deploy.model_format import (
     read_table,
     shield_of,
 )
+from echodrive.deploy.recovery import recovery_of
 from echodrive.deploy.shield import (
     allowed_actions,
     allowed_one,
@@ -79,6 +80,8 @@ class Policy(abc.ABC):
         self.range_min_m = float(metadata["range_min_m"])  # [m]
         self.range_max_m = float(metadata["range_max_m"])  # [m]
         self.shield = shield_of(metadata, path)  # float32 (4, 7) [m]; zeros: off
+        #: The recovery manoeuvres' settings the model brings; None: exported without them.
+        self.recovery = recovery_of(metadata, path)
         # The shield reads clipped ranges, and no clipped range is below range_min_m,
         # so a table entry at or under it never blocks: the shield is then off.
         self._shield_on = bool((self.shield > np.float32(self.range_min_m)).any())

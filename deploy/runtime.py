@@ -2,7 +2,9 @@
 
 Each cycle receives a sensor frame, validates it, asks the policy for an
 action and sends a MOTOR_COMMAND answering that frame's sequence number, with
-the duty the car config gives for the action. Around that core:
+the duty the car config gives for the action. When the policy is stuck, the
+recovery manoeuvres (:mod:`echodrive.deploy.recovery`) choose the motion
+instead: turn on the spot, back up, wait. Around that core:
 
 - safety (:mod:`echodrive.deploy.safety`): the watchdog commands STOP when no
   valid frame came for ``watchdog_timeout_s``, and a lost port is re-opened
@@ -30,6 +32,7 @@ import numpy as np
 
 from echodrive.deploy.carconfig import CarConfig
 from echodrive.deploy.linkcheck import is_transient
+from echodrive.deploy.recovery import Recovery, RecoveryConfig
 from echodrive.deploy.safety import Reconnector, Watchdog
 from echodrive.deploy.stats import RunStats
 from echodrive.deploy.telemetry import TelemetryWriter
@@ -101,6 +104,8 @@ class DrivingPolicy(Protocol):
 
     def act(self, ranges: np.ndarray) -> Action: ...
 
+    def allowed(self, ranges: np.ndarray) -> list[bool]: ...
+
     def q_values(self, ranges: np.ndarray) -> np.ndarray: ...
 
 
@@ -114,6 +119,7 @@ class ControlLoop:
         open_link: ``url -> Link``; ``echodrive.firmware_bridge.host.open_link``
             on the car, a fake in unit tests.
         telemetry: optional per-cycle record writer.
+        recovery: the recovery's settings; None drives with the policy alone.
     """
 
     def __init__(
@@ -124,6 +130,7 @@ class ControlLoop:
         open_link: Callable[[str], Link],
         *,
         telemetry: TelemetryWriter | None = None,
+        recovery: RecoveryConfig | None = None,
     ) -> None:
         self._policy = policy
         self._url = link_url
@@ -135,6 +142,7 @@ class ControlLoop:
         self._ranges = np.full(NUM_SENSORS, NO_ECHO_M, dtype=np.float32)
         self._t0 = time.monotonic()
         self._answer_seq = 0  # seq of the last valid frame, answered by STOPs
+        self.recovery = None if recovery is None else Recovery(recovery, 1)
         self.stats = RunStats()
         self.watchdog = Watchdog(self._timing.watchdog_timeout_s, self._event)
         self.reconnector = Reconnector(link_url, open_link, self._timing, self._event)
@@ -223,7 +231,8 @@ class ControlLoop:
         if frame is None:
             self._check_watchdog(self.now_s())
             return
-        self.stats.frame_received(frame.seq)
+        if self.stats.frame_received(frame.seq) and self.recovery is not None:
+            self._reset_recovery("sequence gap")  # its clock counts sweeps, and some are gone
         fault = frame_ranges_m(frame, self._ranges)
         if fault is not None:
             self._on_invalid_frame(frame, fault)
@@ -231,9 +240,10 @@ class ControlLoop:
         self._answer_seq = frame.seq
         self.watchdog.valid_frame(self.now_s())
         action = self._policy.act(self._ranges)
-        left, right = self._duty[action]
+        motion = int(action) if self.recovery is None else self._recover(action)
+        left, right = self._duty[motion]
         try:
-            link.send(MotorCommand(int(action), left, right, answers_seq=frame.seq))
+            link.send(MotorCommand(motion, left, right, answers_seq=frame.seq))
         except LinkError as exc:
             self._on_link_lost(str(exc))
             return
@@ -248,7 +258,31 @@ class ControlLoop:
                 action,
                 self._policy.q_values(self._ranges),
                 float(latency_us),
+                motion=motion,
             )
+
+    def _recover(self, action: Action) -> int:
+        """The Motion the recovery makes of the policy's ``action``; its changes are logged."""
+        rec = self.recovery
+        motion = rec.step_one(
+            self._ranges.tolist(), self._policy.allowed(self._ranges), int(action)
+        )
+        for ev in rec.events:
+            self._recovery_event(ev.kind, ev.phase.name.lower(), ev.reason)
+        return motion
+
+    def _reset_recovery(self, why: str) -> None:
+        rec = self.recovery
+        rec.reset()
+        for ev in rec.events:
+            self._recovery_event(ev.kind, ev.phase.name.lower(), why)
+        rec.events = []
+
+    def _recovery_event(self, kind: str, phase: str, reason: str) -> None:
+        if kind == "start":
+            self.stats.recoveries += 1
+        log.info("recovery %s: %s (%s)", kind, phase, reason)
+        self._event("recovery", step=kind, phase=phase, reason=reason)
 
     def _on_invalid_frame(self, frame: SensorFrame, fault: FrameFault) -> None:
         self.stats.frames_invalid += 1
@@ -260,6 +294,8 @@ class ControlLoop:
 
     def _check_watchdog(self, now_s: float) -> None:
         if self.watchdog.stop_due(now_s, link_down=self._link is None):
+            if self.recovery is not None:
+                self._reset_recovery("watchdog")
             self._send_stop("watchdog")
 
     def _send_stop(self, why: str) -> None:
@@ -277,6 +313,8 @@ class ControlLoop:
 
     def _on_link_lost(self, reason: str) -> None:
         now_s = self.now_s()
+        if self.recovery is not None:
+            self._reset_recovery("link lost")
         self._drop_link()
         self.reconnector.lost(now_s, reason)
 
@@ -324,4 +362,5 @@ class ControlLoop:
             open_link=self._link,
             watchdog_trips=self.watchdog.trips,
             reconnects=self.reconnector.history,
+            recovery=None if self.recovery is None else self.recovery.counts(),
         )

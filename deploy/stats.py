@@ -62,6 +62,7 @@ class RunStats:
         self.frames_received = 0
         self.frames_invalid = 0
         self.stops_sent = 0  # STOP commands from the watchdog or on shutdown
+        self.recoveries = 0  # recovery manoeuvres started
         self.loop_cpu_s = 0.0  # [s] CPU time of this process inside run() (all threads)
         self.sequence = SequenceTracker()  # sensor frames of the current link
         self.latency = LatencyHistogram()  # the whole run
@@ -76,9 +77,10 @@ class RunStats:
         """Sequence numbers skipped between received frames (a reopened link starts afresh)."""
         return self.sequence.gaps
 
-    def frame_received(self, seq: int) -> None:
+    def frame_received(self, seq: int) -> int:
+        """Count a sensor frame; returns how many frames were missed before it."""
         self.frames_received += 1
-        self.sequence.observe(seq)
+        return self.sequence.observe(seq)
 
     def cycle_done(self, latency_us: int) -> None:
         """One command sent answering a valid frame, ``latency_us`` after it arrived."""
@@ -138,8 +140,12 @@ class RunStats:
         open_link: Link | None,
         watchdog_trips: list[WatchdogTrip],
         reconnects: list[Reconnect],
+        recovery: dict[str, Any] | None = None,
     ) -> dict[str, Any]:
-        """The run's figures as a JSON-ready dict (the ``--summary`` file)."""
+        """The run's figures as a JSON-ready dict (the ``--summary`` file).
+
+        ``recovery`` holds the recovery's counts (None: the run had it off).
+        """
         self._fold_latencies()
         counters = self.link_counters(open_link)
         status = (open_link.last_status if open_link is not None else None) or self._last_status
@@ -155,6 +161,8 @@ class RunStats:
             "crc_errors": counters.crc_errors,
             "framing_errors": counters.framing_errors,
             "stops_sent": self.stops_sent,
+            "recoveries": self.recoveries,
+            "recovery": recovery,
             "watchdog_trips": [asdict(t) for t in watchdog_trips],
             "reconnects": [asdict(r) for r in reconnects],
             "latency_us_p50": self.latency.percentile_us(50),

@@ -165,13 +165,19 @@ class TelemetryWriter:
         action: int,
         q_values: Sequence[float] | None,
         latency_us: float,
+        motion: int | None = None,
     ) -> None:
-        """One control cycle: the frame acted on, the decision and its latency."""
+        """One control cycle: the frame acted on, the decision and its latency.
+
+        ``action`` is the policy's; ``motion`` the Motion sent, written only
+        where it differs (a recovery manoeuvre took over).
+        """
         q = "null" if q_values is None else "[" + ",".join(_num(float(v)) for v in q_values) + "]"
+        extra = "" if motion is None or motion == action else f',"motion":{int(motion)}'
         self._write(
             f'{{"type":"cycle","t_s":{t_s:.6f},"device_time_us":{device_time_us},'
             f'"seq":{seq},"ranges_mm":[{",".join(map(str, ranges_mm))}],'
-            f'"action":{int(action)},"q_values":{q},"latency_us":{latency_us:.1f}}}\n'
+            f'"action":{int(action)}{extra},"q_values":{q},"latency_us":{latency_us:.1f}}}\n'
         )
 
     def write_event(self, t_s: float, kind: str, **fields) -> None:
@@ -281,7 +287,8 @@ class TelemetryRun:
     device_time_us: np.ndarray  # [us] (N,) int64, the device's clock (uint32, wraps)
     seq: np.ndarray  # (N,) int64, sensor frame sequence numbers
     ranges_m: np.ndarray  # [m] (N, 7) float32, no-echo as NO_ECHO_M
-    actions: np.ndarray  # (N,) int64, Action values
+    actions: np.ndarray  # (N,) int64, Action values: the policy's choices
+    motions: np.ndarray  # (N,) int64, Motion values: what was sent (a manoeuvre or the action)
     q_values: np.ndarray  # (N, 4) float32, NaN where not recorded
     latency_us: np.ndarray  # [us] (N,) float64, frame received -> command sent
     events: tuple[dict, ...]
@@ -377,6 +384,7 @@ def _run_arrays(header: dict, cycles: list[dict], events: list[dict]) -> Telemet
         seq=np.array([c["seq"] for c in cycles], dtype=np.int64),
         ranges_m=ranges_m,
         actions=np.array([c["action"] for c in cycles], dtype=np.int64),
+        motions=np.array([c.get("motion", c["action"]) for c in cycles], dtype=np.int64),
         q_values=q,
         latency_us=np.array([c["latency_us"] for c in cycles], dtype=np.float64),
         events=tuple(events),

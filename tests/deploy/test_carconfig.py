@@ -7,8 +7,15 @@ from pathlib import Path
 import pytest
 
 from echodrive.deploy.carconfig import CarConfig, MotorConfig, load_car_config
+from echodrive.deploy.recovery import RecoveryConfig
 from echodrive.errors import ConfigError
-from echodrive.layout import DEFAULT_DUTY_PERMILLE, SENSOR_ANGLES_DEG, Action, sensor_layout
+from echodrive.layout import (
+    DEFAULT_MOTION_DUTY_PERMILLE,
+    SENSOR_ANGLES_DEG,
+    Action,
+    Motion,
+    sensor_layout,
+)
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "deploy" / "car.example.toml"
 
@@ -21,7 +28,8 @@ def _write(tmp_path: Path, text: str) -> Path:
 
 def test_no_file_gives_the_emulator_calibrated_defaults():
     cfg = load_car_config(None)
-    assert cfg.wire_duty_permille == DEFAULT_DUTY_PERMILLE
+    assert cfg.wire_duty_permille == DEFAULT_MOTION_DUTY_PERMILLE
+    assert cfg.recovery and cfg.recovery_settings == ()
     assert cfg.sensor_angles_deg == SENSOR_ANGLES_DEG
     assert cfg.timing.watchdog_timeout_s == pytest.approx(0.2)
     assert cfg.expected_layout() == sensor_layout()
@@ -51,6 +59,37 @@ forward = [600, 600]
     assert cfg.wire_duty_permille[Action.LEFT] == (-270, 840)
 
 
+def test_manoeuvre_duties_and_recovery_settings_come_from_the_file(tmp_path):
+    path = _write(
+        tmp_path,
+        """
+[motors.right]
+inverted = true
+[duty_permille]
+spin_left = [-300, 300]
+reverse = [-150, -150]
+[recovery]
+clear_m = 1.2
+idle_s = 5
+""",
+    )
+    cfg = load_car_config(path)
+    assert cfg.duty_permille[Motion.SPIN_LEFT] == (-300, 300)
+    assert cfg.wire_duty_permille[Motion.SPIN_LEFT] == (-300, -300)
+    assert cfg.wire_duty_permille[Motion.REVERSE] == (-150, 150)
+    assert cfg.wire_duty_permille[Motion.SPIN_RIGHT] == (200, 200)  # default, inverted right
+    brought = RecoveryConfig(radius_m=1.0, period_s=0.1, spin_rate_radps=1.2, reverse_speed_mps=0.5)
+    mine = cfg.recovery_config(brought)
+    assert (mine.clear_m, mine.idle_s, mine.blocked_s) == (1.2, 5.0, brought.blocked_s)
+    off = load_car_config(_write(tmp_path, "[recovery]\nenabled = false\n"))
+    assert off.recovery is False
+
+
+def test_four_duty_pairs_take_the_manoeuvres_defaults():
+    cfg = CarConfig(duty_permille=((600, 600), (0, 0), (300, 700), (700, 300)))
+    assert cfg.duty_permille[len(Action) :] == DEFAULT_MOTION_DUTY_PERMILLE[len(Action) :]
+
+
 def test_trimmed_duty_is_clipped_to_full_scale():
     cfg = CarConfig(
         duty_permille=((900, 900), (0, 0), (300, 700), (700, 300)),
@@ -76,7 +115,12 @@ def test_sensor_angles_feed_the_expected_model_layout(tmp_path):
         ("[duty_permille]\nforward = [500, 1001]\n", "duty_permille.forward"),
         ("[duty_permille]\nforward = [500.5, 500]\n", "duty_permille.forward"),
         ("[duty_permille]\nstop = [10, 10]\n", "duty_permille.stop"),
-        ("[duty_permille]\nreverse = [-500, -500]\n", "duty_permille.reverse"),
+        ("[duty_permille]\nmanual = [100, 100]\n", "duty_permille.manual"),
+        ("[duty_permille]\nreverse = [-1001, -500]\n", "duty_permille.reverse"),
+        ("[recovery]\nenabled = 1\n", "recovery.enabled"),
+        ("[recovery]\nclear_m = -1.0\n", "recovery.clear_m"),
+        ("[recovery]\nclear_m = 'far'\n", "recovery.clear_m"),
+        ("[recovery]\nradius_m = 2.0\n", "recovery.radius_m"),
         ("[runtime]\nwatchdog_timeout_s = 0\n", "runtime.watchdog_timeout_s"),
         ("[runtime]\nwatchdog_timeout_s = nan\n", "runtime.watchdog_timeout_s"),
         ("[runtime]\nwatchdog_ms = 200\n", "runtime.watchdog_ms"),

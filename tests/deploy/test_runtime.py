@@ -14,11 +14,12 @@ import pytest
 from runtime_fakes import FAST, FakePolicy, FakePort, frame, run_loop
 
 from echodrive.deploy.carconfig import CarConfig, MotorConfig
+from echodrive.deploy.recovery import RecoveryConfig
 from echodrive.deploy.runtime import ControlLoop, FrameFault, RunLimits, StopReason, frame_ranges_m
 from echodrive.deploy.telemetry import TelemetryWriter, read_telemetry
 from echodrive.deploy.telemetry_report import summarize
 from echodrive.firmware_bridge.messages import NO_ECHO_MM, SensorFrame, SensorStatus
-from echodrive.layout import NO_ECHO_M, Action
+from echodrive.layout import NO_ECHO_M, Action, Motion
 
 
 def test_conversion_is_the_simulators_float32_of_centimetres():
@@ -126,3 +127,69 @@ def test_telemetry_records_every_cycle_and_the_watchdog(tmp_path):
     assert run.q_values[1, 2] == np.float32(0.7)
     s = summarize(run)
     assert s.watchdog_trips == 1 and s.watchdog_stopped_s > 0
+
+
+class WallPolicy(FakePolicy):
+    """Its shield allows only STOP while the front reads under 0.5 m, and it then stops."""
+
+    def allowed(self, ranges: np.ndarray) -> list[bool]:
+        ok = bool(ranges[3] >= 0.5)
+        return [ok, True, ok, ok]
+
+    def act(self, ranges: np.ndarray) -> Action:
+        self.seen.append(ranges.copy())
+        return Action.FORWARD if ranges[3] >= 0.5 else Action.STOP
+
+
+RECOVERY = RecoveryConfig(radius_m=1.0, period_s=0.1, spin_rate_radps=1.2, reverse_speed_mps=0.5)
+
+
+def _recovering_run(script, steps, tel=None):
+    port = FakePort(*script) if isinstance(script, tuple) else FakePort(script)
+    loop = ControlLoop(WallPolicy(), "fake:", CarConfig(timing=FAST), port, telemetry=tel,
+                       recovery=RECOVERY)  # fmt: skip
+    with loop:
+        reason = loop.run(threading.Event(), RunLimits(max_steps=steps))
+    return loop, reason, [c for c in port.commands()[:steps]]
+
+
+def test_a_blocked_car_spins_after_a_second_and_hands_back_when_clear(tmp_path):
+    script = [frame(i, near_mm=400) for i in range(1, 16)] + [frame(i) for i in range(16, 21)]
+    path = tmp_path / "t.jsonl"
+    with TelemetryWriter(path, {"model": "fake"}) as tel:
+        loop, _, cmds = _recovering_run(script, 20, tel)
+    car = CarConfig()
+    motions = [c.action for c in cmds]
+    assert motions == [Motion.STOP] * 9 + [Motion.SPIN_LEFT] * 6 + [Motion.FORWARD] * 5
+    spin = cmds[9]
+    assert (spin.left_permille, spin.right_permille) == car.wire_duty_permille[Motion.SPIN_LEFT]
+    s = loop.summary(StopReason.MAX_STEPS)
+    assert s["recoveries"] == 1 and s["recovery"]["spins"] == 1
+    run = read_telemetry(path).runs[0]
+    assert run.actions.tolist() == [Action.STOP] * 15 + [Action.FORWARD] * 5  # the policy's
+    assert run.motions.tolist() == motions
+    events = [(e["step"], e["phase"], e["reason"]) for e in run.events if e["kind"] == "recovery"]
+    assert events == [("start", "spin", "blocked"), ("end", "off", "clear")]
+
+
+def test_a_sequence_gap_restarts_the_recovery_clock():
+    script = [frame(i, near_mm=400) for i in (*range(1, 9), *range(12, 30))]
+    _, _, cmds = _recovering_run(script, 26)
+    motions = [c.action for c in cmds]
+    # 8 blocked frames, then 3 missing: the count starts again at the gap.
+    assert motions[:17] == [Motion.STOP] * 17
+    assert motions[17] == Motion.SPIN_LEFT
+
+
+def test_a_reconnect_ends_a_manoeuvre_and_restarts_the_count():
+    first = [frame(i, near_mm=400) for i in range(1, 13)] + [("lost",)]
+    second = [frame(i, near_mm=400) for i in range(1, 15)]
+    loop, _, cmds = _recovering_run((first, second), 26)
+    # Commands answering frames, per link: the second link's seq starts at 1 again.
+    answers = [(c.answers_seq, c.action) for c in cmds]
+    restart = next(k for k in range(1, len(answers)) if answers[k][0] < answers[k - 1][0])
+    before = [a for seq, a in answers[:restart]]
+    after = [a for seq, a in answers[restart:]]
+    assert before[9:12] == [Motion.SPIN_LEFT] * 3  # spinning when the port vanished
+    assert after[:9] == [Motion.STOP] * 9 and after[9] == Motion.SPIN_LEFT  # counted afresh
+    assert loop.stats.recoveries == 2
