@@ -40,6 +40,13 @@ def register(subparsers) -> None:
         metavar="PATH",
         help="a trained policy drives: an exported policy.onnx or qtable.npz, or a run folder",
     )
+    p.add_argument(
+        "--recovery",
+        choices=("on", "off"),
+        default="on",
+        help="with --policy or --model: the recovery manoeuvres drive above it when it is "
+        "stuck, as on the car, shown in the status line (default on)",
+    )
     p.set_defaults(func=run)
 
 
@@ -88,10 +95,12 @@ def _screenshot(args: argparse.Namespace, policy) -> int:
     from echodrive.atomic import atomic_output
     from echodrive.sim import UrbanEnv
 
-    env = UrbanEnv(_scenario(args, policy), render_mode="rgb_array")
+    recovery = args.recovery == "on" and policy.recovery is not None
+    driver = policy.driver(recovery)
+    env = UrbanEnv(_scenario(args, policy), render_mode="rgb_array", manoeuvres=recovery)
     obs, info = env.reset(seed=args.seed)
     for _ in range(args.steps):
-        obs, _r, term, trunc, info = env.step(int(policy.act_batch(obs[None])[0]))
+        obs, _r, term, trunc, info = env.step(int(driver(obs[None])[0]))
         if term or trunc:
             break
     env.render()
@@ -113,9 +122,11 @@ def _interactive(args: argparse.Namespace) -> int:
     if problem is not None:
         raise EchodriveError(f"{problem}; write a picture instead: {_screenshot_hint(args)}")
     policy = _policy(args)
-    env = UrbanEnv(_scenario(args, policy))
+    recovery = policy is not None and args.recovery == "on" and policy.recovery is not None
+    env = UrbanEnv(_scenario(args, policy), manoeuvres=recovery)
     driver = "you" if policy is None else args.model or policy.name
-    window = Window(env, seed=args.seed, policy=policy.act_batch if policy else None, driver=driver)
+    drive = policy.driver(recovery) if policy else None
+    window = Window(env, seed=args.seed, policy=drive, driver=driver)
     print(f"echodrive sim: {driver} driving; h in the window lists the keys, q quits")
     window.run()
     return 0

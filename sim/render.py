@@ -292,11 +292,21 @@ class Window:
 
     def status(self) -> str:
         parts = [f"seed {self.seed}", f"{self.driver} driving"]
+        manoeuvre = self.manoeuvre()
+        if manoeuvre is not None:
+            parts.append(f"RECOVERY: {manoeuvre}")
         if self.paused:
             parts.append("PAUSED")
         if self.ended_frames is not None and not self.collision:
             parts.append("step limit")
         return "  ".join([*parts, "h: help"])
+
+    def manoeuvre(self) -> str | None:
+        """The recovery manoeuvre the policy's driver is making (``spin``, ...), or None."""
+        recovery = getattr(self.policy, "recovery", None)
+        if recovery is None or not recovery.active[0]:
+            return None
+        return recovery.phase_name(0)
 
     def action(self) -> int:
         """The held (or tapped) arrow's action, else the policy's, else FORWARD."""
@@ -323,6 +333,9 @@ class Window:
     def _new_episode(self, seed: int) -> None:
         self.seed = seed
         self.obs, _info = self.env.reset(seed=seed)
+        reset = getattr(self.policy, "reset", None)
+        if reset is not None:  # the recovery above a policy starts afresh
+            reset(np.zeros(1, dtype=np.int64))
         self.collision: str | None = None
         self.ended_frames, self._restart = None, False
         self._tapped.clear()

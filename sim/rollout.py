@@ -69,7 +69,10 @@ class Rollout:
 
     ``seed`` is what ``UrbanVectorEnv.reset`` takes: an int ``s`` seeds
     environment ``i`` with ``s + i``, a list gives every environment its own.
-    Close it (or use it as a context manager) when done.
+    A policy with state of its own (the recovery above a policy,
+    ``deploy.recovery.RecoveringPolicy``) says so: ``manoeuvres = True`` if its
+    actions include the manoeuvres, and ``reset(rows)`` is called with the
+    rows whose episode ended. Close it (or use it as a context manager) when done.
     """
 
     def __init__(
@@ -83,8 +86,13 @@ class Rollout:
     ) -> None:
         self.policy = policy
         self.env = UrbanVectorEnv(
-            num_envs, scenario, max_steps=max_steps, autoreset_mode="same_step"
+            num_envs,
+            scenario,
+            max_steps=max_steps,
+            autoreset_mode="same_step",
+            manoeuvres=getattr(policy, "manoeuvres", False),
         )
+        self._reset_rows = getattr(policy, "reset", None)
         reset_seed = seed if seed is None or isinstance(seed, (int, np.integer)) else list(seed)
         self.obs, _ = self.env.reset(seed=reset_seed)
 
@@ -92,8 +100,13 @@ class Rollout:
         """Act on the current observations and advance every environment once."""
         actions = np.asarray(self.policy(self.obs), dtype=np.int64)
         obs, reward, terminated, truncated, info = self.env.step(actions)
-        self.obs = obs
-        return VectorStep(obs, reward, terminated, truncated, info)
+        self.last_obs, self.last_actions, self.obs = self.obs, actions, obs
+        step = VectorStep(obs, reward, terminated, truncated, info)
+        if self._reset_rows is not None:
+            done = step.done
+            if done.any():
+                self._reset_rows(np.flatnonzero(done))
+        return step
 
     def episodes(self) -> Iterator[FinishedEpisode]:
         """Finished episodes, forever, in finishing order (same step: env order)."""
@@ -129,6 +142,8 @@ class EpisodeOutcomes:
     distance_m: np.ndarray  # [m] odometer
     progress_m: np.ndarray  # [m] along the lanes' direction (``sim/progress.py``)
     stalled: np.ndarray  # bool: ended by ``stall_steps`` without ``stall_m`` of progress
+    #: Why each episode ended, as an observer labelled it (None without one).
+    ended_as: list[str] | None = None
 
     @property
     def crash_rate(self) -> float:
@@ -156,6 +171,7 @@ def run_episodes(
     stop_at_progress_m: float | None = None,
     stall_steps: int | None = None,
     stall_m: float = 1.0,
+    observer: Any = None,
 ) -> EpisodeOutcomes:
     """One episode per seed until it crashes, reaches ``max_steps``, drives ``stop_at_m``
     [m] on the odometer, makes ``stop_at_progress_m`` [m] of progress or stalls: makes
@@ -163,6 +179,10 @@ def run_episodes(
 
     An episode stopped at a cap or a stall records the collision of that step
     (usually none), its steps, its distance and its progress.
+
+    An ``observer`` (``train.census.DriveCensus``) sees every step
+    (``observe(readings, actions, odometers)``) and labels each episode as it
+    ends (``label(world, row, collision, stalled, progress_capped, step_capped)``).
     """
     seeds = np.asarray(list(seeds), dtype=np.int64)
     n = len(seeds)
@@ -175,16 +195,21 @@ def run_episodes(
     # Every running row has made t steps since its reset; progress_ago[t % stall_steps] holds
     # each row's progress stall_steps steps before step t.
     progress_ago = np.zeros((stall_steps or 0, n))
+    labels: list[str] = [""] * n
     t = 0
     with Rollout(policy, n, scenario, seed=seeds.tolist(), max_steps=max_steps) as rollout:
         while running.any():
             step = rollout.step()
             t += 1
+            if observer is not None:
+                observer.observe(rollout.last_obs, rollout.last_actions, step.info["distance_m"])
             ended = step.done
+            capped = np.zeros(n, dtype=bool)
             if stop_at_m is not None:
                 ended = ended | (step.info["distance_m"] >= stop_at_m)
             if stop_at_progress_m is not None:
-                ended = ended | (step.info["episode_progress_m"] >= stop_at_progress_m)
+                capped = step.info["episode_progress_m"] >= stop_at_progress_m
+                ended = ended | capped
             if stall_steps:
                 now = step.info["episode_progress_m"]
                 slot = progress_ago[t % stall_steps]
@@ -197,5 +222,12 @@ def run_episodes(
             steps[rows] = step.info["step"][rows]
             dist[rows] = step.info["distance_m"][rows]
             progress[rows] = step.info["episode_progress_m"][rows]
+            if observer is not None:
+                for i in np.flatnonzero(rows).tolist():
+                    labels[i] = observer.label(rollout.env.world, i, int(collision[i]),
+                                               bool(stalled[i]), bool(capped[i]),
+                                               bool(step.truncated[i]))  # fmt: skip
             running &= ~rows
-    return EpisodeOutcomes(seeds, collision, steps, dist, progress, stalled)
+    return EpisodeOutcomes(
+        seeds, collision, steps, dist, progress, stalled, labels if observer is not None else None
+    )

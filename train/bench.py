@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from echodrive.sim.scenario import DEFAULT_SCENARIO
+from echodrive.train.bench_report import RECOVERY_ROW
 from echodrive.train.config import PAPER_ITERATIONS
 from echodrive.train.evaluate import DEFAULT_SEEDS
 from echodrive.train.learners import ALGOS, learner_spec
@@ -32,6 +33,11 @@ from echodrive.train.learners import ALGOS, learner_spec
 BASELINE_ENVS = 128
 #: The baselines scored like learners, in table order.
 BENCH_BASELINES: tuple[str, ...] = ("stop", "random", "rule")
+#: The scripted baseline that drives with the recovery manoeuvres, as the learners do: the
+#: hand-written policy a learned one must beat (``bench_report.TARGET_RECOVERY_FACTOR``).
+RECOVERY_BASELINE = "rule"
+#: Its row in the bench's baselines.
+RECOVERY_BASELINE_ROW = RECOVERY_ROW
 #: The world with a real HC-SR04's imperfections, where the learners are evaluated too.
 SENSOR_SCENARIO = "urban-hcsr04"
 #: Worker processes that score the baselines and evaluate each policy as soon as
@@ -57,6 +63,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jobs", type=int, default=2, help="trainings run at once")
     parser.add_argument("--algos", default=",".join(ALGOS), help="comma-separated subset")
     parser.add_argument("--no-free-drive", action="store_true", help="skip the continuing drives")
+    parser.add_argument(
+        "--recovery",
+        choices=("on", "off"),
+        default="on",
+        help="evaluate the learners with the recovery manoeuvres above them, as on the car "
+        f"(default on; the {RECOVERY_BASELINE} baseline is evaluated both ways)",
+    )
     parser.add_argument(
         "--sensor-scenario",
         default=SENSOR_SCENARIO,
@@ -134,17 +147,20 @@ def _train_all(
     return summaries
 
 
-def score_baseline(name: str, iterations: int, seed: int, scenario: str) -> dict[str, Any]:
-    """Baseline ``name`` over ``iterations`` training-seed episodes, in every reading of a run."""
-    from echodrive.sim.baselines import make_policy
+def score_baseline(
+    name: str, iterations: int, seed: int, scenario: str, recovery: bool = False
+) -> dict[str, Any]:
+    """Baseline ``name`` over ``iterations`` training-seed episodes, in every reading of a run;
+    with ``recovery``, behind the default shield with the recovery manoeuvres above it."""
     from echodrive.sim.rollout import Rollout
     from echodrive.train.config import DEFAULT_MAX_STEPS
+    from echodrive.train.evaluate import policy_from_baseline
     from echodrive.train.loop import forward_step_m, train_reset_seed
     from echodrive.train.metrics import Readings
 
     start = time.monotonic()
     readings = Readings(forward_step_m(scenario))
-    policy = make_policy(name, seed)
+    policy = policy_from_baseline(name, seed).driver(recovery)
     reset_seed = train_reset_seed(seed, 0)
     with Rollout(
         policy, BASELINE_ENVS, scenario, seed=reset_seed, max_steps=DEFAULT_MAX_STEPS
@@ -184,14 +200,14 @@ def _entry(summary: dict[str, Any], evaluation: dict[str, Any], eval_s: float) -
 
 
 def _evaluate(
-    target: str, baseline: bool, seeds: list[int], free_drive: bool, scenario: str
+    target: str, baseline: bool, seeds: list[int], free_drive: bool, scenario: str, recovery: bool
 ) -> tuple[dict[str, Any], float]:
     """Evaluate the run folder ``target`` (or the baseline named so) in a worker process."""
     from echodrive.train.evaluate import evaluate_policy, policy_from_baseline, policy_from_run
 
     t0 = time.monotonic()
     policy = policy_from_baseline(target) if baseline else policy_from_run(target)
-    ev = evaluate_policy(policy, seeds, scenario, free_drive=free_drive)
+    ev = evaluate_policy(policy, seeds, scenario, free_drive=free_drive, recovery=recovery)
     return ev, time.monotonic() - t0
 
 
@@ -243,15 +259,25 @@ def run(args: argparse.Namespace) -> int:
             )
             for name in BENCH_BASELINES
         }
+        scored[RECOVERY_BASELINE_ROW] = pool.submit(
+            score_baseline, RECOVERY_BASELINE, args.iterations, train_seeds[0],
+            DEFAULT_SCENARIO, True,
+        )  # fmt: skip
         base_evals = {
-            name: pool.submit(_evaluate, name, True, seeds, free, DEFAULT_SCENARIO)
+            name: pool.submit(_evaluate, name, True, seeds, free, DEFAULT_SCENARIO, False)
             for name in BENCH_BASELINES
         }
+        base_evals[RECOVERY_BASELINE_ROW] = pool.submit(
+            _evaluate, RECOVERY_BASELINE, True, seeds, free, DEFAULT_SCENARIO, True
+        )
         evals: dict[tuple[Path, str], concurrent.futures.Future] = {}
+        recovery = args.recovery == "on"
 
         def on_trained(folder: Path) -> None:
             for scen in scenarios:
-                evals[folder, scen] = pool.submit(_evaluate, str(folder), False, seeds, free, scen)
+                evals[folder, scen] = pool.submit(
+                    _evaluate, str(folder), False, seeds, free, scen, recovery
+                )
 
         summaries = _train_all(args, jobs, on_trained)
         per_seed: dict[str, list[dict[str, Any]]] = {a: [] for a in algos}
@@ -267,6 +293,10 @@ def run(args: argparse.Namespace) -> int:
         for name in BENCH_BASELINES:
             ev, eval_s = base_evals[name].result()
             baselines[name] = _entry(scored[name].result(), ev, eval_s)
+        ev, eval_s = base_evals[RECOVERY_BASELINE_ROW].result()
+        baselines[RECOVERY_BASELINE_ROW] = _entry(
+            scored[RECOVERY_BASELINE_ROW].result(), ev, eval_s
+        )
     result: dict[str, Any] = {
         "algorithms": {a: runs[0] for a, runs in per_seed.items()},
         "baselines": baselines,
@@ -282,6 +312,7 @@ def run(args: argparse.Namespace) -> int:
     result["sensor_scenario"] = sensor
     result["iterations"] = args.iterations
     result["seeds"] = seeds
+    result["recovery"] = args.recovery
     result["note"] = WINDOW_NOTE
     result["wall_s"] = time.monotonic() - start
     result["load_average"] = [round(x, 2) for x in os.getloadavg()]

@@ -18,12 +18,16 @@ from echodrive.train.paper import (
     TARGET_BENCH_WALL_S,
     TARGET_COLLISION_FREE_KM,
     TARGET_COLLISIONS_PER_KM,
+    TARGET_RECOVERY_BASELINE_FACTOR,
     TARGET_RULE_FACTOR,
     TARGET_SENSOR_COLLISION_FREE_KM,
     TARGET_TABULAR_COLLISION_FREE_KM,
+    TARGET_TABULAR_RECOVERY_BASELINE_FACTOR,
 )
 
 NAN = float("nan")
+#: The scripted baseline that drives with the recovery manoeuvres (``bench.RECOVERY_BASELINE_ROW``).
+RECOVERY_ROW = "rule+recovery"
 
 
 def _num(x: float | None, width: int = 8, digits: int = 4) -> str:
@@ -147,7 +151,11 @@ def tables(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _learner_targets(algo: str, entry: dict[str, Any], rule_rate: float | None) -> dict:
+def _learner_targets(
+    algo: str, entry: dict[str, Any], rule_rate: float | None, scripted_km: float | None
+) -> dict:
+    """``algo``'s targets on one run; ``rule_rate`` the rule baseline's collisions per km,
+    ``scripted_km`` the recovering scripted baseline's km of progress per incident."""
     h = headline(entry)
     out: dict[str, bool] = {}
     paper_f1 = TABLE3[algo][3]
@@ -170,6 +178,17 @@ def _learner_targets(algo: str, entry: dict[str, Any], rule_rate: float | None) 
         out[f"{algo}_collisions_per_progress_km_le_rule_over_{TARGET_RULE_FACTOR:g}"] = (
             rate is not None and rate <= rule_rate / TARGET_RULE_FACTOR
         )
+    per_incident = h["progress_km_per_incident"]
+    if scripted_km is not None and free is not None:
+        factor = (
+            TARGET_RECOVERY_BASELINE_FACTOR
+            if algo == "mlp-sarsa"
+            else TARGET_TABULAR_RECOVERY_BASELINE_FACTOR
+        )
+        # None: no incident at all in the drives, which beats any finite figure.
+        out[f"{algo}_km_per_incident_ge_{factor:g}x_scripted_recovery"] = (
+            per_incident is None or per_incident >= factor * scripted_km
+        )
     return out
 
 
@@ -179,10 +198,12 @@ def targets(result: dict[str, Any], per_seed: dict[str, list[dict[str, Any]]]) -
     With several training seeds every learner target must hold for every seed.
     """
     rule_rate = headline(result["baselines"]["rule"])["collisions_per_progress_km"]
+    scripted = result["baselines"].get(RECOVERY_ROW)
+    scripted_km = headline(scripted)["progress_km_per_incident"] if scripted else None
     out: dict[str, bool] = {}
     for algo, runs in per_seed.items():
         for entry in runs:
-            for key, ok in _learner_targets(algo, entry, rule_rate).items():
+            for key, ok in _learner_targets(algo, entry, rule_rate, scripted_km).items():
                 out[key] = out.get(key, True) and ok
     out[f"bench_wall_le_{TARGET_BENCH_WALL_S:.0f}_s"] = result["wall_s"] <= TARGET_BENCH_WALL_S
     return out

@@ -69,6 +69,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     e.add_argument("--scenario", help=f"scenario (default: the run's, else {DEFAULT_SCENARIO})")
     e.add_argument("--no-free-drive", action="store_true", help="skip the 20 km drives")
+    add_recovery_argument(e)
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=cmd_evaluate)
 
@@ -226,6 +227,17 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_recovery_argument(parser: argparse.ArgumentParser) -> None:
+    """``--recovery on|off``: whether the recovery manoeuvres drive above the policy."""
+    parser.add_argument(
+        "--recovery",
+        choices=("on", "off"),
+        default="on",
+        help="the recovery manoeuvres above the policy, as on the car: turn on the spot or "
+        "back up when stuck (default on; off drives with the policy and its shield alone)",
+    )
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """Evaluate a run, an exported model or a baseline on held-out seeds."""
     from echodrive.train.evaluate import evaluate_policy, parse_seeds, resolve_policy
@@ -233,7 +245,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     seeds = parse_seeds(args.seeds)
     policy = resolve_policy(args.target, args.policy)
     scenario = args.scenario or policy.scenario or DEFAULT_SCENARIO
-    result = evaluate_policy(policy, seeds, scenario, free_drive=not args.no_free_drive)
+    result = evaluate_policy(
+        policy, seeds, scenario, free_drive=not args.no_free_drive, recovery=args.recovery == "on"
+    )
     if policy.scenario_hash and policy.scenario_hash != result["scenario_hash"]:
         print(
             f"echodrive: warning: {policy.source} was trained on a different version of "
@@ -260,5 +274,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         line += f", {free['stalls']} stalls"
         if free["progress_km_per_incident"] is not None:
             line += f", {free['progress_km_per_incident']:.2f} km per collision or stall"
+        line += "; ended as " + ", ".join(f"{k} {v}" for k, v in free["ended_as"].items())
+        if free["recovery"] is not None:
+            rec = free["recovery"]
+            line += (
+                f"; recovery: {rec['started']} started, {rec['spins']} spins, "
+                f"{rec['reverses']} reverses, {rec['waits']} waits"
+            )
     print(line)
     return 0

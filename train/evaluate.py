@@ -33,9 +33,9 @@ from typing import Any
 
 import numpy as np
 
+from echodrive.deploy.recovery import RecoveringPolicy, RecoveryConfig
 from echodrive.errors import ConfigError, ModelFormatError
 from echodrive.sim.baselines import BatchPolicy
-from echodrive.sim.outcomes import Collision
 
 EVAL_MAX_STEPS = 1000  # [steps] per scored episode, as in training
 FREE_DRIVE_CAP_M = 20_000.0  # [m] of progress: collision-free drives stop here
@@ -53,13 +53,51 @@ BASELINES: tuple[str, ...] = ("rule", "random", "forward", "stop")
 
 @dataclass(frozen=True)
 class GreedyPolicy:
-    """A batched greedy policy and where it came from."""
+    """A batched greedy policy and where it came from.
+
+    ``shield`` and ``recovery`` are what the recovery manoeuvres above the
+    policy need (``deploy/recovery.py``): the policy's shield table and the
+    recovery's settings for its car; None where the policy has none.
+    """
 
     name: str  # algo, baseline name or exported model kind
     source: str  # run folder, model file or "baseline"
     scenario: str | None  # the scenario it was trained in, if known
     scenario_hash: str | None
     act_batch: BatchPolicy  # ranges (N, 7) [m] -> actions (N,) int
+    shield: np.ndarray | None = None  # float32 (4, 7) [m]
+    recovery: RecoveryConfig | None = None
+    #: Whether ``act_batch`` applies ``shield`` itself (trained policies) or not (baselines).
+    shielded: bool = True
+
+    def driver(self, recovery: bool) -> BatchPolicy:
+        """What drives an evaluation: the policy, or a fresh recovery above it.
+
+        Under the recovery a policy that does not apply its shield itself is
+        held to it: a move the shield does not allow becomes STOP.
+        """
+        if not recovery:
+            return self.act_batch
+        if self.shield is None or self.recovery is None:
+            raise ConfigError(
+                f"{self.source}: {self.name} has no recovery settings; evaluate it with "
+                "--recovery off"
+            )
+        act = self.act_batch if self.shielded else _held_to(self.act_batch, self.shield)
+        return RecoveringPolicy(act, self.shield, self.recovery)
+
+
+def _held_to(act_batch: BatchPolicy, shield: np.ndarray) -> BatchPolicy:
+    """``act_batch`` with every move ``shield`` does not allow replaced by STOP."""
+    from echodrive.deploy.shield import allowed_actions
+    from echodrive.layout import Action
+
+    def act(ranges_m: np.ndarray) -> np.ndarray:
+        actions = np.asarray(act_batch(ranges_m), dtype=np.int64)
+        ok = allowed_actions(ranges_m, shield)[np.arange(len(actions)), actions]
+        return np.where(ok, actions, int(Action.STOP))
+
+    return act
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -85,10 +123,14 @@ def parse_seeds(text: str) -> list[int]:
 def policy_from_run(run_dir: str | Path) -> GreedyPolicy:
     """The greedy policy of a training run folder (its latest checkpoint)."""
     from echodrive.train.checkpoint import load_run
+    from echodrive.train.learners.base import recovery_for
 
     art = load_run(run_dir)
     act = art.learner.learner_class().greedy_policy(art.model)
-    return GreedyPolicy(art.algo, str(run_dir), art.scenario, art.scenario_hash, act)
+    return GreedyPolicy(
+        art.algo, str(run_dir), art.scenario, art.scenario_hash, act,
+        art.shield, recovery_for(art.scenario),
+    )  # fmt: skip
 
 
 def policy_from_model_file(path: str | Path) -> GreedyPolicy:
@@ -104,14 +146,26 @@ def policy_from_model_file(path: str | Path) -> GreedyPolicy:
     kind = str(getattr(policy, "kind", Path(path).suffix.lstrip(".")))
     algo = meta.get("algorithm") if isinstance(meta, dict) else None
     name = f"{algo} ({kind})" if algo else kind
-    return GreedyPolicy(name, str(path), scenario, scenario_hash, policy.act_batch)
+    return GreedyPolicy(
+        name, str(path), scenario, scenario_hash, policy.act_batch, policy.shield, policy.recovery
+    )
 
 
 def policy_from_baseline(name: str, seed: int = 0) -> GreedyPolicy:
-    """One of the sim's scripted baselines (``rule``, ``random``, ``forward``, ``stop``)."""
-    from echodrive.sim.baselines import make_policy
+    """One of the sim's scripted baselines (``rule``, ``random``, ``forward``, ``stop``).
 
-    return GreedyPolicy(name, "baseline", None, None, make_policy(name, seed))
+    Each can drive with the recovery above it, behind the learners' default
+    shield (``GreedyPolicy.driver``), which the recovery's trigger reads.
+    """
+    from echodrive.sim import DEFAULT_SCENARIO
+    from echodrive.sim.baselines import make_policy
+    from echodrive.train.learners.base import default_shield, recovery_for
+
+    shield = default_shield(DEFAULT_SCENARIO)
+    return GreedyPolicy(
+        name, "baseline", None, None, make_policy(name, seed), shield,
+        recovery_for(DEFAULT_SCENARIO), shielded=False,
+    )  # fmt: skip
 
 
 def resolve_policy(target: str | None, baseline: str | None) -> GreedyPolicy:
@@ -137,9 +191,18 @@ def _km(x: float) -> float:
 
 
 def evaluate_policy(
-    policy: GreedyPolicy, seeds: list[int], scenario: str, *, free_drive: bool = True
+    policy: GreedyPolicy,
+    seeds: list[int],
+    scenario: str,
+    *,
+    free_drive: bool = True,
+    recovery: bool = True,
 ) -> dict[str, Any]:
-    """Score ``policy`` on ``seeds`` (see the module docstring); a JSON-ready dict."""
+    """Score ``policy`` on ``seeds`` (see the module docstring); a JSON-ready dict.
+
+    With ``recovery`` the recovery manoeuvres drive above the policy when it
+    is stuck, in both drives, as they do on the car.
+    """
     from echodrive.sim import get_scenario, scenario_hash
     from echodrive.sim.rollout import run_episodes
     from echodrive.train.metrics import f1_of, progress_outcome
@@ -147,7 +210,8 @@ def evaluate_policy(
     start = time.monotonic()
     cfg = get_scenario(scenario)
     forward_step_m = cfg.ego_speed_mps * cfg.control_period_s
-    scored = run_episodes(policy.act_batch, seeds, scenario, max_steps=EVAL_MAX_STEPS)
+    driver = policy.driver(recovery)
+    scored = run_episodes(driver, seeds, scenario, max_steps=EVAL_MAX_STEPS)
     tp, fp, fn = scored.counts()
     with_progress = [
         progress_outcome(c, n, p, forward_step_m)
@@ -162,6 +226,7 @@ def evaluate_policy(
         "trained_scenario_hash": policy.scenario_hash,
         "seeds": [int(s) for s in seeds],
         "max_steps": EVAL_MAX_STEPS,
+        "recovery": _recovery_counts(driver) if recovery else None,
         "tp": tp,
         "fp": fp,
         "fn": fn,
@@ -190,32 +255,44 @@ def evaluate_policy(
         ],
     }
     if free_drive:
-        result["free_drive"] = free_drive_summary(policy, seeds, scenario)
+        result["free_drive"] = free_drive_summary(policy, seeds, scenario, recovery=recovery)
     result["wall_s"] = time.monotonic() - start
     return result
 
 
-def free_drive_summary(policy: GreedyPolicy, seeds: list[int], scenario: str) -> dict[str, Any]:
-    """Continuing drives to the first collision, 20 km of progress, a stall or the step cap."""
-    from echodrive.sim.rollout import run_episodes
+def _recovery_counts(driver: Any) -> dict[str, int]:
+    """The recovery's totals of a drive (nothing started if it never had to)."""
+    rec = getattr(driver, "recovery", None)
+    if rec is None:
+        return {"started": 0, "spins": 0, "reverses": 0, "waits": 0, "steps_active": 0}
+    return rec.counts()
 
+
+def free_drive_summary(
+    policy: GreedyPolicy, seeds: list[int], scenario: str, *, recovery: bool = True
+) -> dict[str, Any]:
+    """Continuing drives to the first collision, 20 km of progress, a stall or the step cap;
+    with the census of why each ended (``census.py``)."""
+    from echodrive.sim.rollout import run_episodes
+    from echodrive.train.census import DriveCensus
+
+    driver = policy.driver(recovery)
+    census = DriveCensus(driver, policy.shield, len(seeds))
     drive = run_episodes(
-        policy.act_batch,
+        driver,
         seeds,
         scenario,
         max_steps=FREE_DRIVE_MAX_STEPS,
         stop_at_progress_m=FREE_DRIVE_CAP_M,
         stall_steps=FREE_DRIVE_STALL_STEPS,
         stall_m=FREE_DRIVE_STALL_M,
+        observer=census,
     )
     collisions = int(np.count_nonzero(drive.collision))
     stalls = int(np.count_nonzero(drive.stalled))
     progress_km = _km(drive.progress_m.sum())
     odometer_km = _km(drive.distance_m.sum())
-    ended = [
-        Collision(c).kind or ("20km" if p >= FREE_DRIVE_CAP_M else "stall" if s else "step_cap")
-        for c, p, s in zip(drive.collision, drive.progress_m, drive.stalled, strict=True)
-    ]
+    ended = drive.ended_as
     incidents = collisions + stalls
     return {
         "progress_km_median": _km(np.median(drive.progress_m)),
@@ -229,6 +306,8 @@ def free_drive_summary(policy: GreedyPolicy, seeds: list[int], scenario: str) ->
         "stalls": stalls,
         # None when no drive ended in a collision or a stall.
         "progress_km_per_incident": progress_km / incidents if incidents else None,
+        "ended_as": dict(sorted(census.labels.items())),
+        "recovery": _recovery_counts(driver) if recovery else None,
         "stall_steps": FREE_DRIVE_STALL_STEPS,
         "stall_m": FREE_DRIVE_STALL_M,
         "cap_progress_km": FREE_DRIVE_CAP_M / 1000.0,

@@ -37,12 +37,17 @@ TABLE3: dict[str, tuple[int, int, int, float]] = {
 #: Greedy MLP-SARSA's median collision-free progress over held-out seeds.
 TARGET_COLLISION_FREE_KM = 10.0  # [km]
 #: Greedy SARSA's and Q-learning's median collision-free progress.
-TARGET_TABULAR_COLLISION_FREE_KM = 1.0  # [km]
+TARGET_TABULAR_COLLISION_FREE_KM = 2.0  # [km]
 #: Greedy MLP-SARSA's collisions per km of progress, at most.
 TARGET_COLLISIONS_PER_KM = 0.1  # [1/km]
 #: Greedy MLP-SARSA's median collision-free progress with a real HC-SR04's imperfections.
 TARGET_SENSOR_COLLISION_FREE_KM = 5.0  # [km]
 #: Every learner has at most 1/this of the rule baseline's collisions per km of progress.
 TARGET_RULE_FACTOR = 10.0
+#: Km of progress per incident (collision or stall) against the scripted baseline driving
+#: with the same recovery manoeuvres: MLP-SARSA makes at least this many times its figure ...
+TARGET_RECOVERY_BASELINE_FACTOR = 2.0
+#: ... and the tabular learners at least match it.
+TARGET_TABULAR_RECOVERY_BASELINE_FACTOR = 1.0
 #: The whole ``echodrive bench paper`` should finish within this.
 TARGET_BENCH_WALL_S = 600.0  # [s]

@@ -27,7 +27,10 @@ def bench(tmp_path_factory) -> tuple[dict, str]:
 def test_bench_scores_learners_and_baselines_in_every_reading(bench):
     result, _ = bench
     assert list(result["algorithms"]) == ["sarsa"]
-    assert list(result["baselines"]) == ["stop", "random", "rule"]
+    assert list(result["baselines"]) == ["stop", "random", "rule", "rule+recovery"]
+    assert result["baselines"]["rule"]["eval"]["recovery"] is None
+    assert result["baselines"]["rule+recovery"]["eval"]["recovery"] is not None
+    assert result["algorithms"]["sarsa"]["eval"]["recovery"] is not None  # as on the car
     for entry in [*result["algorithms"].values(), *result["baselines"].values()]:
         # Table 1's TP + FP + FN (+ NP) is the iteration count in both per-episode readings.
         assert entry["tp"] + entry["fp"] + entry["fn"] == ITERATIONS

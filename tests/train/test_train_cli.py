@@ -82,7 +82,9 @@ def test_evaluate_baseline_with_free_drive_matches_single_env_episodes():
     from echodrive.sim import UrbanEnv
     from echodrive.sim.baselines import POLICIES
 
-    proc = run_cli("evaluate", "--policy", "forward", "--seeds", "10000-10003", "--json")
+    proc = run_cli(
+        "evaluate", "--policy", "forward", "--seeds", "10000-10003", "--recovery", "off", "--json"
+    )
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     rng = np.random.default_rng(0)
@@ -108,16 +110,19 @@ def test_evaluate_baseline_with_free_drive_matches_single_env_episodes():
 def test_a_parked_car_s_free_drives_end_as_stalls():
     from echodrive.train.evaluate import FREE_DRIVE_STALL_STEPS
 
-    proc = run_cli("evaluate", "--policy", "stop", "--seeds", "10000-10002", "--json")
+    args = ("--policy", "stop", "--seeds", "10000-10002", "--recovery", "off")
+    proc = run_cli("evaluate", *args, "--json")
     assert proc.returncode == 0, proc.stderr
     free = json.loads(proc.stdout)["free_drive"]
-    assert [d["ended"] for d in free["drives"]] == ["stall"] * 3
+    # The census names why: it stood where the shield allowed moves.
+    assert [d["ended"] for d in free["drives"]] == ["chosen_stop"] * 3
+    assert free["ended_as"] == {"chosen_stop": 3}
     assert [d["steps"] for d in free["drives"]] == [FREE_DRIVE_STALL_STEPS] * 3
     assert free["stalls"] == 3 and free["collisions"] == 0
     assert free["progress_km_per_incident"] == 0.0
     assert (
-        "3 stalls, 0.00 km per collision or stall"
-        in run_cli("evaluate", "--policy", "stop", "--seeds", "10000-10002").stdout
+        "3 stalls, 0.00 km per collision or stall; ended as chosen_stop 3"
+        in run_cli("evaluate", *args).stdout
     )
 
 

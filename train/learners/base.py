@@ -18,7 +18,13 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from echodrive.deploy.shield import CarMotion, shield_distances, stop_distances
+from echodrive.deploy.recovery import RecoveryConfig
+from echodrive.deploy.shield import (
+    DEFAULT_SHIELD_MARGIN_M,
+    CarMotion,
+    shield_distances,
+    stop_distances,
+)
 from echodrive.layout import Action
 from echodrive.train.learners import learner_spec
 
@@ -106,25 +112,59 @@ def shield_for(hp: Any, scenario: str) -> np.ndarray:
     turns' rows at ``hp.shield_turn_margin_m`` if that is set), else the
     older single-distance stop (``hp.safety_stop_m``; 0: no shield, all zeros).
     """
-    from echodrive.sim import get_scenario
-
     if hp.shield_margin_m is None:
         return stop_distances(hp.safety_stop_m)
+    motion = car_motion(scenario, blind_gaps=hp.shield_blind_gaps)
+    table = shield_distances(motion, hp.shield_margin_m)
+    if hp.shield_turn_margin_m is not None:
+        turns = shield_distances(motion, hp.shield_turn_margin_m)
+        table[[Action.LEFT, Action.RIGHT]] = turns[[Action.LEFT, Action.RIGHT]]
+    return table
+
+
+def car_motion(scenario: str, *, blind_gaps: bool = False) -> CarMotion:
+    """What the shield knows of ``scenario``'s car (``deploy/shield.py``)."""
+    from echodrive.sim import get_scenario
+
     cfg = get_scenario(scenario)
-    motion = CarMotion(
+    return CarMotion(
         radius_m=cfg.ego_radius_m,
         speed_mps=cfg.ego_speed_mps,
         turn_rate_radps=cfg.turn_rate_radps,
         period_s=cfg.control_period_s,
         beam_width_deg=cfg.beam_width_deg,
         rays_per_sensor=cfg.rays_per_sensor,
-        obstacle_radius_m=cfg.orange_radius_m if hp.shield_blind_gaps else None,
+        obstacle_radius_m=cfg.orange_radius_m if blind_gaps else None,
     )
-    table = shield_distances(motion, hp.shield_margin_m)
-    if hp.shield_turn_margin_m is not None:
-        turns = shield_distances(motion, hp.shield_turn_margin_m)
-        table[[Action.LEFT, Action.RIGHT]] = turns[[Action.LEFT, Action.RIGHT]]
-    return table
+
+
+def default_shield(scenario: str) -> np.ndarray:
+    """The learners' default shield on ``scenario``'s car: the geometric table at the
+    default margin (what a scripted baseline drives behind when the recovery is on)."""
+    return shield_distances(car_motion(scenario), DEFAULT_SHIELD_MARGIN_M)
+
+
+def recovery_for(scenario: str) -> RecoveryConfig:
+    """The recovery's default settings for ``scenario``'s car (``deploy/recovery.py``).
+
+    The car's disc, control period and cones are the scenario's; the spin's
+    turn rate and the reverse's speed are its drive model's (``echodrive.drive``).
+    """
+    from echodrive.drive import DriveModel
+    from echodrive.layout import DEFAULT_MOTION_DUTY_PERMILLE, Motion
+    from echodrive.sim import get_scenario
+
+    cfg = get_scenario(scenario)
+    drive = DriveModel.for_car(cfg.ego_speed_mps, cfg.turn_rate_radps)
+    _, spin = drive.twist(*DEFAULT_MOTION_DUTY_PERMILLE[Motion.SPIN_LEFT])
+    back, _ = drive.twist(*DEFAULT_MOTION_DUTY_PERMILLE[Motion.REVERSE])
+    return RecoveryConfig(
+        radius_m=cfg.ego_radius_m,
+        period_s=cfg.control_period_s,
+        spin_rate_radps=abs(spin),
+        reverse_speed_mps=abs(back),
+        beam_width_deg=cfg.beam_width_deg,
+    )
 
 
 def run_shield(config: dict[str, Any]) -> np.ndarray:
