@@ -7,11 +7,13 @@ Spin, BackUp and Wait when a robot's progress fails:
 - **Trigger.** The shield has allowed only STOP for ``blocked_s`` (the car is
   alongside a wall and no move of the paper's four keeps its margin), or the
   car has stood with moves allowed for ``idle_s``, longer than waiting for
-  traffic needs.
+  traffic needs (a standoff, or a policy that will not go on where it is).
 - **Spin.** Turn on the spot toward the side with more room (the summed
   readings of the three sensors on each side), until the way ahead is clear.
   The car is a disc turning about its centre, so a spin brings it no nearer
-  to anything standing; it stops after ``spin_max_s`` (a full turn).
+  to anything standing; it stops after ``spin_max_s`` (a full turn). A car
+  that stood with the way ahead clear turns at least ``idle_turn_rad``
+  first: what it needs is a new view.
 - **Reverse.** Where a full turn found no clear way ahead, back up at most
   ``reverse_m``, slowly. No sensor looks behind the car: the way back is
   judged on what the front sensors saw of it while the car spun (a reading
@@ -90,6 +92,7 @@ class RecoveryConfig:
     beam_width_deg: float = 15.0  # [deg] full cone of one sensor
     blocked_s: float = 1.0  # [s] of only STOP allowed before the car spins
     idle_s: float = 20.0  # [s] standing with moves allowed before the car spins
+    idle_turn_rad: float = math.pi / 2  # [rad] an idle car turns at least this far
     clear_m: float = 0.8  # [m] the five front sensors must read beyond this to hand back
     spin_max_s: float | None = None  # [s] longest spin; None: one full turn
     reverse_m: float = 0.5  # [m] longest reverse
@@ -97,7 +100,10 @@ class RecoveryConfig:
     wait_s: float = 2.0  # [s] standing still before the next spin when nothing helped
 
     #: Fields the car's config may override (the rest describe the car itself).
-    TUNABLE = ("blocked_s", "idle_s", "clear_m", "spin_max_s", "reverse_m", "margin_m", "wait_s")
+    TUNABLE = (
+        "blocked_s", "idle_s", "idle_turn_rad", "clear_m", "spin_max_s", "reverse_m", "margin_m",
+        "wait_s",
+    )  # fmt: skip
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -184,10 +190,12 @@ class Recovery:
         self._spin_steps, self._wait_steps = c.spin_steps, c.steps(c.wait_s)
         self._reverse_steps = c.steps(c.reverse_m / c.reverse_speed_mps)
         self._spin_step_rad = c.spin_rate_radps * c.period_s
+        self._idle_turn_steps = math.ceil(c.idle_turn_rad / self._spin_step_rad - 1e-9)
         self.phase = np.zeros(n, dtype=np.int8)
         self.blocked = np.zeros(n, dtype=np.int64)  # steps in a row with only STOP allowed
         self.idle = np.zeros(n, dtype=np.int64)  # steps in a row standing with moves allowed
         self.elapsed = np.zeros(n, dtype=np.int64)  # steps in the current manoeuvre
+        self.hold = np.zeros(n, dtype=np.int64)  # steps before the recovery may hand back
         self.spin_dir = np.ones(n, dtype=np.int8)  # +1 counter-clockwise (left), -1 right
         self.turned = np.zeros(n)  # [rad] signed turn of the current spin
         self.reversed_once = np.zeros(n, dtype=bool)  # this recovery has backed up already
@@ -237,6 +245,7 @@ class Recovery:
         self.blocked[rows] = 0
         self.idle[rows] = 0
         self.elapsed[rows] = 0
+        self.hold[rows] = 0
 
     def step(self, ranges_m: np.ndarray, allowed: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """The Motion ``(N,)`` int64 of every car this step.
@@ -254,8 +263,6 @@ class Recovery:
         standing = (motion == _STOP) & ~only_stop
         if not self.phase.any():  # every car drives: count, and start where a count runs out
             self.blocked = np.where(only_stop, self.blocked + 1, 0)
-            if standing.any():
-                standing &= ~self._clear(ranges_m, allowed)
             self.idle = np.where(standing, self.idle + 1, 0)
             if (self.blocked < self._blocked_steps).all() and (self.idle < self._idle_steps).all():
                 return motion
@@ -266,7 +273,7 @@ class Recovery:
             clear = self._clear(r, allowed)
             off = self.phase == Phase.OFF
             self.blocked = np.where(off & only_stop, self.blocked + 1, 0)
-            self.idle = np.where(off & standing & ~clear, self.idle + 1, 0)
+            self.idle = np.where(off & standing, self.idle + 1, 0)
             self._start(r)
             self._hand_back(clear)
         self._advance(r)
@@ -276,6 +283,7 @@ class Recovery:
         motion[self.phase == Phase.WAIT] = Motion.STOP
         on = self.phase != Phase.OFF
         self.elapsed += on
+        self.hold = np.maximum(self.hold - on, 0)
         self.steps_active += on
         self.turned[spin] += self.spin_dir[spin] * self._spin_step_rad
         return motion
@@ -308,6 +316,7 @@ class Recovery:
             return
         self.started[start] += 1
         self.reversed_once[start] = False
+        self.hold[start] = np.where(why_blocked[start], 0, self._idle_turn_steps)
         for car in start.tolist():
             why = "blocked" if why_blocked[car] else "idle"
             self.events.append(RecoveryEvent(car, "start", Phase.SPIN, why))
@@ -327,7 +336,7 @@ class Recovery:
         self.idle[cars] = 0
 
     def _hand_back(self, clear: np.ndarray) -> None:
-        done = np.flatnonzero((self.phase != Phase.OFF) & clear)
+        done = np.flatnonzero((self.phase != Phase.OFF) & clear & (self.hold == 0))
         if not done.size:
             return
         self.phase[done] = Phase.OFF

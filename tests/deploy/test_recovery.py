@@ -57,15 +57,21 @@ def test_the_spin_hands_back_only_when_the_fan_ahead_is_clear_and_forward_allowe
     assert [(e.kind, e.reason) for e in rec.events] == [("end", "clear")]
 
 
-def test_a_car_standing_with_moves_allowed_spins_after_idle_s_unless_the_way_is_clear():
+def test_a_car_standing_with_moves_allowed_spins_after_idle_s():
     rec = Recovery(CAR.overridden(idle_s=2.0))
     vehicle_ahead = np.array([4.0, 4.0, 1.0, 0.6, 1.0, 4.0, 4.0])
     motions = run(rec, vehicle_ahead, ALL, action=Action.STOP, steps=20)
     assert motions[:19] == [Motion.STOP] * 19 and motions[19] == Motion.SPIN_LEFT
     assert rec.events[0].reason == "idle"
-    free = Recovery(CAR.overridden(idle_s=2.0))
-    assert run(free, FAR, ALL, action=Action.STOP, steps=40) == [Motion.STOP] * 40
-    assert free.started[0] == 0  # spinning cannot help a car that chose to stand in the open
+
+
+def test_a_car_that_stands_where_the_way_is_clear_turns_a_quarter_before_handing_back():
+    rec = Recovery(CAR.overridden(idle_s=2.0))
+    quarter = math.ceil((math.pi / 2) / (CAR.spin_rate_radps * CAR.period_s))
+    motions = run(rec, FAR, ALL, action=Action.STOP, steps=20 + quarter)
+    assert motions[19 : 19 + quarter] == [Motion.SPIN_LEFT] * quarter
+    assert motions[19 + quarter] == Motion.STOP  # handed back: the policy's own choice
+    assert rec.started[0] == 1 and rec.phase[0] == Phase.OFF
 
 
 def test_a_full_turn_without_a_way_backs_up_where_the_look_around_saw_room():
