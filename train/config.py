@@ -67,8 +67,6 @@ class EpsilonSchedule:
             raise ConfigError(f"epsilon decay_episodes must be >= 0, got {self.decay_episodes}")
 
 
-
-
 #: Tabular bin edges [m] from the car's body: "danger" below 0.3 m (one 0.28 m
 #: step of FORWARD from contact), "near" below 1.0 m, "mid" below 2.5 m, "far"
 #: beyond. A car facing a wall must start its turn (2.3 m radius) about 2.5 m
@@ -119,6 +117,9 @@ class TabularHyperparameters:
     #: The older single-distance safety stop, kept so runs trained with it read back
     #: as they were; 0: off. Not used together with ``shield_margin_m``.
     safety_stop_m: float = SAFETY_STOP_OFF  # [m]
+    #: Train with the recovery manoeuvres above the behaviour policy, as the car drives
+    #: (``deploy/recovery.py``): a trapped car turns away instead of ending its episode stuck.
+    recovery: bool = False
 
     def validate(self) -> None:
         _check_shield(self.shield_margin_m, self.safety_stop_m, self.shield_blind_gaps,
@@ -202,6 +203,9 @@ class MlpHyperparameters:
     #: The older single-distance safety stop, kept so runs trained with it read back
     #: as they were; 0: off. Not used together with ``shield_margin_m``.
     safety_stop_m: float = SAFETY_STOP_OFF  # [m]
+    #: Train with the recovery manoeuvres above the behaviour policy, as the car drives
+    #: (``deploy/recovery.py``): a trapped car turns away instead of ending its episode stuck.
+    recovery: bool = False
 
     def validate(self) -> None:
         _check_shield(self.shield_margin_m, self.safety_stop_m, self.shield_blind_gaps,
@@ -240,7 +244,10 @@ class MlpHyperparameters:
 TABULAR_PRESETS: dict[str, TabularHyperparameters] = {
     "default": TabularHyperparameters(),
     "paper": TabularHyperparameters(
-        discount=0.9, reward=PAPER_REWARD, shield_margin_m=None, n_step=1,
+        discount=0.9,
+        reward=PAPER_REWARD,
+        shield_margin_m=None,
+        n_step=1,
         bin_edges_m=PAPER_BIN_EDGES_M,
     ),
 }

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from echodrive.atomic import write_json_atomic
+from echodrive.deploy.recovery import Recovery
 from echodrive.deploy.shield import allowed_actions, shielded_explore
 from echodrive.layout import Action
 from echodrive.train.checkpoint import (
@@ -32,7 +33,7 @@ from echodrive.train.checkpoint import (
     load_checkpoint,
 )
 from echodrive.train.learners import learner_spec
-from echodrive.train.learners.base import Learner, Transition, shield_for
+from echodrive.train.learners.base import Learner, Transition, recovery_for, shield_for
 from echodrive.train.learners.nstep import NStepReturns
 from echodrive.train.metrics import Readings
 from echodrive.train.metrics_csv import EpisodeRecord, append_metrics, truncate_metrics
@@ -196,6 +197,11 @@ class _Stepper:
     The behaviour policy is epsilon-greedy among the actions the safety shield
     (``shield``, ``deploy/shield.py``) allows, so the actions stored and
     learned from, ``a`` and SARSA's ``a'``, are ones the car could take.
+
+    With ``recovery`` (``deploy/recovery.py``) the recovery manoeuvres drive
+    above the behaviour policy, as on the car. A step they drove teaches the
+    learner nothing of its own action (the car did something else); its
+    reward still counts in the returns of the steps before it.
     """
 
     def __init__(
@@ -207,13 +213,16 @@ class _Stepper:
         rng: np.random.Generator,
         run: _Run,
         reset_seed: int,
+        recovery: Recovery | None = None,
     ) -> None:
         self.env, self.learner, self.hp, self.rng, self.run = env, learner, hp, rng, run
         self.shield = shield
+        self.recovery = recovery
         obs, _ = env.reset(seed=reset_seed)
         self.feats = learner.features(obs)
         self.epsilon = hp.epsilon.value(run.readings.episodes)
-        self.actions, _ = self.behave(self.feats, obs)
+        self.actions, allowed = self.behave(self.feats, obs)
+        self.motions, self.own = self.drive(obs, allowed, self.actions)
         self.ep_return = np.zeros(hp.num_envs, dtype=np.float64)
         self.still = np.zeros(hp.num_envs, dtype=np.int64)  # consecutive STOP steps per env
         self.returns = NStepReturns(hp.n_step, hp.discount)
@@ -225,10 +234,20 @@ class _Stepper:
         greedy = self.learner.greedy(feats, allowed)
         return shielded_explore(greedy, allowed, self.epsilon, self.rng), allowed
 
+    def drive(
+        self, obs: np.ndarray, allowed: np.ndarray, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The motions the car makes of ``actions``, and which rows are the policy's own
+        (None: all; without a recovery every action is made as chosen)."""
+        if self.recovery is None:
+            return actions, None
+        motions = self.recovery.step(obs, allowed, actions)
+        return motions, ~self.recovery.active
+
     def step(self, budget: int) -> int:
         """One vector step and one learner update; returns the episodes counted."""
         learner, run = self.learner, self.run
-        obs, reward, terminated, truncated, info = self.env.step(self.actions)
+        obs, reward, terminated, truncated, info = self.env.step(self.motions)
         run.env_steps += self.hp.num_envs
         run.readings.record_step(info["collision"])
         done = terminated | truncated
@@ -251,6 +270,7 @@ class _Stepper:
                 self.feats, self.actions, reward, boot_feats, next_actions, terminated, next_allowed
             ),
             done,
+            self.own,
         )
         loss = None if ready is None else learner.update(ready)
         if loss is not None:
@@ -264,7 +284,13 @@ class _Stepper:
             self.epsilon = self.hp.epsilon.value(run.readings.episodes)
             learner.schedule(run.readings.episodes, budget)
             # Fresh episodes start with an action chosen in their own first state.
-            next_actions[rows] = self.behave(next_feats[rows], obs[rows])[0]
+            fresh, fresh_allowed = self.behave(next_feats[rows], obs[rows])
+            next_actions[rows] = fresh
+            next_allowed = next_allowed.copy()
+            next_allowed[rows] = fresh_allowed
+            if self.recovery is not None:
+                self.recovery.reset(rows)
+        self.motions, self.own = self.drive(obs, next_allowed, next_actions)
         self.feats, self.actions = next_feats, next_actions
         return counted
 
@@ -304,6 +330,7 @@ def train_run(
         config["scenario"],
         max_steps=int(config["max_steps"]),
         autoreset_mode="same_step",
+        manoeuvres=hp.recovery,
     )
     bar = tqdm(
         total=budget,
@@ -320,9 +347,11 @@ def train_run(
     try:
         learner.schedule(run.readings.episodes, budget)
         shield = shield_for(hp, config["scenario"])
+        recovery = Recovery(recovery_for(config["scenario"]), hp.num_envs) if hp.recovery else None
         stepper = _Stepper(
-            env, learner, hp, shield, rng, run, train_reset_seed(seed, run.readings.episodes)
-        )
+            env, learner, hp, shield, rng, run, train_reset_seed(seed, run.readings.episodes),
+            recovery,
+        )  # fmt: skip
         while run.readings.episodes < budget:
             if should_stop():
                 interrupted = True

@@ -32,7 +32,12 @@ def _rows(t: Transition | None) -> dict[int, tuple]:
     return {
         int(s): (float(r), int(s2), int(a2), bool(term), float(g))
         for s, r, s2, a2, term, g in zip(
-            t.features, t.rewards, t.next_features, t.next_actions, t.terminated, t.discounts,
+            t.features,
+            t.rewards,
+            t.next_features,
+            t.next_actions,
+            t.terminated,
+            t.discounts,
             strict=True,
         )
     }
@@ -89,3 +94,22 @@ def test_tabular_targets_bootstrap_with_each_rows_own_discount():
 def test_n_below_one_is_refused(n):
     with pytest.raises(ValueError, match="n must be >= 1"):
         NStepReturns(n, GAMMA)
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_steps_the_recovery_drove_start_no_transition_but_their_rewards_count(n):
+    """Row 0's steps 1 and 2 were driven by the recovery: no window starts there, and the
+    windows of the steps before them still sum their rewards."""
+    acc = NStepReturns(n, GAMMA)
+    never = np.zeros(2, bool)
+    keeps = [np.array([True, True]), np.array([False, True]), np.array([False, True])]
+    out = {}
+    for t in range(7):
+        keep = keeps[t] if t < len(keeps) else None
+        out.update(_rows(acc.push(_step(t, [1.0, 2.0]), never, keep)))
+    starts = sorted(out)
+    assert 10 not in starts and 20 not in starts  # row 0 at steps 1 and 2
+    assert 11 in starts and 21 in starts  # row 1 kept them
+    assert 0 in starts and 30 in starts
+    want = sum(GAMMA**k for k in range(n))
+    assert out[0][0] == pytest.approx(want)  # steps 0..n-1 of row 0, recovery steps included

@@ -37,23 +37,39 @@ class NStepReturns:
             raise ValueError(f"n must be >= 1, got {n}")
         self.n, self.discount = n, discount
         self._ring: list[Transition] = []  # the last n one-step batches, oldest first
+        self._keep: list[np.ndarray | None] = []  # their ``keep`` masks
         self._pending: np.ndarray | None = None  # (N,) steps of each row not yet emitted
 
-    def push(self, t: Transition, ended: np.ndarray) -> Transition | None:
+    def push(
+        self, t: Transition, ended: np.ndarray, keep: np.ndarray | None = None
+    ) -> Transition | None:
         """Add one vector step (``ended``: rows whose episode ended with it); return the
-        transitions that are now complete, or None if there are none."""
+        transitions that are now complete, or None if there are none.
+
+        ``keep`` (bool per row, None: all) marks the rows whose action this step
+        is the learner's to learn from; the others (the recovery manoeuvres drove)
+        start no transition, though their rewards count in the windows of the
+        steps before them.
+        """
         if self.n == 1:
+            if keep is not None and not keep.all():
+                t = _rows(t, np.flatnonzero(keep))
             return _with_discounts(t, np.full(len(t.actions), self.discount))
         if self._pending is None or len(self._pending) != len(t.actions):
-            self._ring, self._pending = [], np.zeros(len(t.actions), dtype=np.int64)
-        self._ring = [*self._ring[-(self.n - 1):], t]
+            self._ring, self._keep = [], []
+            self._pending = np.zeros(len(t.actions), dtype=np.int64)
+        self._ring = [*self._ring[-(self.n - 1) :], t]
+        self._keep = [*self._keep[-(self.n - 1) :], keep]
         self._pending += 1
         ended = np.asarray(ended, dtype=bool)
         out: list[Transition] = []
         ret = np.zeros(len(t.actions), dtype=np.float64)
-        for age, first in enumerate(reversed(self._ring)):  # age 0: this step
-            ret = first.rewards + self.discount * ret
-            rows = np.flatnonzero((self._pending > age) & (ended | (age == self.n - 1)))
+        for age, (first, kept) in enumerate(
+            zip(reversed(self._ring), reversed(self._keep), strict=True)
+        ):
+            ret = first.rewards + self.discount * ret  # age 0: this step
+            due = (self._pending > age) & (ended | (age == self.n - 1))
+            rows = np.flatnonzero(due if kept is None else due & kept)
             if rows.size:
                 out.append(_window(first, t, rows, ret[rows], self.discount ** (age + 1)))
         self._pending = np.where(ended, 0, np.minimum(self._pending, self.n - 1))
@@ -61,6 +77,12 @@ class NStepReturns:
             return None
         fields = [f.name for f in dataclasses.fields(Transition)]
         return Transition(*(np.concatenate([getattr(o, k) for o in out]) for k in fields))
+
+
+def _rows(t: Transition, rows: np.ndarray) -> Transition:
+    """The transitions of ``rows`` only."""
+    values = (getattr(t, f.name) for f in dataclasses.fields(Transition))
+    return Transition(*(None if v is None else v[rows] for v in values))
 
 
 def _with_discounts(t: Transition, discounts: np.ndarray) -> Transition:
