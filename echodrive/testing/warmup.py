@@ -4,11 +4,13 @@ numba compiles a kernel on first use and caches it on disk. A test that
 starts ``echodrive emulate`` or ``echodrive train`` as a child process waits
 a bounded time for it, and on a cold cache the child would spend that time
 compiling. Compiling in the test process first fills the cache every child
-then loads.
+then loads. ``ECHODRIVE_TEST_WARMUP=0`` skips it, for a quick run of tests
+that start no such child.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 
@@ -20,7 +22,7 @@ _done = False
 def warm_sim_kernels() -> float:
     """Run each compiled entry point of the simulator once; returns the seconds it took."""
     global _done
-    if _done:
+    if _done or os.environ.get("ECHODRIVE_TEST_WARMUP") == "0":
         return 0.0
     start = time.monotonic()
     print(
