@@ -312,7 +312,36 @@ def _check_extra(args: argparse.Namespace) -> None:
         )
 
 
+#: Exit code after the reader of our output went away: what a shell reports for
+#: a program killed by SIGPIPE (128 + 13), as ``cat big | head -1`` gives for cat.
+EXIT_CLOSED_PIPE = 141
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; a closed standard output (``| head -1``) ends it quietly."""
+    try:
+        try:
+            return _main(argv)
+        finally:  # (also after --help's SystemExit) not at interpreter exit, where it can't be caught
+            sys.stdout.flush()
+    except BrokenPipeError:
+        _silence_stdout()
+        return EXIT_CLOSED_PIPE
+
+
+def _silence_stdout() -> None:
+    """Point standard output at /dev/null, so the interpreter's last flush cannot fail."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):  # no stdout at all, or not a file descriptor (a test's capture)
+        pass
+
+
+def _main(argv: Sequence[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(_command_of(argv))
     args, extras = parser.parse_known_args(argv)
