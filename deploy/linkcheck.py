@@ -21,9 +21,9 @@ import errno
 import os
 from pathlib import Path
 
-from echodrive.errors import LinkError
+from echodrive.errors import ConfigError, LinkError
 from echodrive.firmware_bridge.host import Link, LinkUrl, open_link, parse_link_url
-from echodrive.firmware_bridge.wire import DEFAULT_BITRATE, LinkKind
+from echodrive.firmware_bridge.wire import DEFAULT_BAUD, DEFAULT_BITRATE, LinkKind
 
 SYS_CLASS_NET = Path("/sys/class/net")
 IFF_UP = 0x1  # the administrative "up" bit of /sys/class/net/IFACE/flags
@@ -88,3 +88,34 @@ def _check_socketcan(url: LinkUrl, sys_net: Path) -> None:
             f"sudo ip link set {url.channel} up type can bitrate {DEFAULT_BITRATE} restart-ms 100, "
             "or at every boot with deploy/systemd/80-can0.network (docs/raspberry-pi.md)"
         ) from OSError(errno.ENETDOWN, os.strerror(errno.ENETDOWN))
+
+
+def noise_advice(url: str | LinkUrl) -> str:
+    """What to check when input arrives on the link but not one valid frame does.
+
+    A port that is another device's (a GPS, a modem, the wrong USB adapter),
+    or the right one read at the wrong baud or bit rate, gives bytes the
+    decoder throws away and nothing it accepts: the status line says so
+    instead of looking like silence.
+    """
+    try:
+        parsed = url if isinstance(url, LinkUrl) else parse_link_url(url)
+    except ConfigError:
+        return f"is {url} the microcontroller's link?"
+    if parsed.kind is LinkKind.SERIAL:
+        return (
+            f"is {parsed.channel} the microcontroller's port, and {parsed.baud} baud its "
+            f"firmware's rate (echodrive's firmware: {DEFAULT_BAUD}; ?baud=N in --link)? "
+            "Another device's port, or a wrong baud rate, looks like this"
+        )
+    if parsed.kind is LinkKind.CAN_SLCAN:
+        return (
+            f"is {parsed.channel} the CAN adapter, and {parsed.bitrate} bit/s the bus's bit "
+            f"rate (the microcontroller's; echodrive's default: {DEFAULT_BITRATE})? A wrong bit "
+            "rate, or a bus whose other nodes are all that is heard, looks like this"
+        )
+    return (
+        f"is the microcontroller on {parsed.channel}, and does the bus run at its bit rate "
+        f"(ip -details link show {parsed.channel}; echodrive's default: {DEFAULT_BITRATE})? "
+        "A wrong bit rate, or a bus whose other nodes are all that is heard, looks like this"
+    )

@@ -29,7 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from echodrive.deploy.carconfig import CarConfig
-from echodrive.deploy.linkcheck import is_transient
+from echodrive.deploy.linkcheck import is_transient, noise_advice
 from echodrive.deploy.safety import Reconnector, Watchdog
 from echodrive.deploy.stats import RunStats
 from echodrive.deploy.telemetry import TelemetryWriter
@@ -311,9 +311,13 @@ class ControlLoop:
             return
         counters = self.stats.link_counters(self._link)
         trips, reconnects = len(self.watchdog.trips), len(self.reconnector.history)
-        log.info("%s", self.stats.status_line(now_s, counters, trips, reconnects))
-        if self.watchdog.last_valid_s is None:
-            log.warning("no valid sensor frame yet after %.1f s on %s", now_s, self._url)
+        line, noise_only = self.stats.status_line(now_s, counters, trips, reconnects)
+        if noise_only:
+            log.warning("%s: %s", line, noise_advice(self._url))
+        else:
+            log.info("%s", line)
+            if self.watchdog.last_valid_s is None:
+                log.warning("no valid sensor frame yet after %.1f s on %s", now_s, self._url)
 
     def summary(self, reason: StopReason, *, error: str | None = None) -> dict:
         """The run's figures as a JSON-ready dict (written by ``--summary``)."""

@@ -67,6 +67,7 @@ class RunStats:
         self.latency = LatencyHistogram()  # the whole run
         self._window = LatencyHistogram()  # since the last status line
         self._window_start = (0.0, 0)  # (time [s], cycles) at the last status line
+        self._window_counters = LinkCounters()  # the link counters at the last status line
         self._pending_us: list[int] = []  # [us] not yet folded into the histograms
         self._closed_links = LinkCounters()  # summed over every link closed so far
         self._last_status: DeviceStatus | None = None  # of the last closed link
@@ -108,19 +109,45 @@ class RunStats:
 
     def status_line(
         self, now_s: float, counters: LinkCounters, watchdog_trips: int, reconnects: int
-    ) -> str:
-        """The periodic status line (the window's rate and p99); starts the next window."""
+    ) -> tuple[str, bool]:
+        """The periodic status line (the window's rate and p99); starts the next window.
+
+        Returns the line and whether the window was noise only: input arrived
+        (bytes or frames the decoder threw away, frames of other CAN nodes) but
+        not one valid message, which is what a port that is not the
+        microcontroller's, or a wrong baud or bit rate, looks like. That line
+        then gives the window's counts instead of the usual figures.
+        """
         self._fold_latencies()
         start_s, start_cycles = self._window_start
+        window = LinkCounters(
+            **{
+                f.name: getattr(counters, f.name) - getattr(self._window_counters, f.name)
+                for f in dataclasses.fields(counters)
+            }
+        )
+        noise = window.frames_rejected + window.bytes_discarded + window.foreign_frames
         rate = (self.cycles - start_cycles) / (now_s - start_s)
         p99_us = self._window.percentile_us(99)
         p99 = "n/a" if p99_us is None else f"{p99_us:.0f} us"
         self._window.clear()
         self._window_start = (now_s, self.cycles)
+        self._window_counters = counters
+        if window.frames_received == 0 and noise > 0:
+            return (
+                f"status: no valid frame in {now_s - start_s:.1f} s, yet input arrives: "
+                f"{window.bytes_discarded} bytes discarded, {window.frames_rejected} frames "
+                f"rejected ({window.framing_errors} framing errors, {window.crc_errors} crc "
+                f"errors, {window.other_errors} other), {window.foreign_frames} frames of "
+                "other CAN nodes",
+                True,
+            )
         return (
             f"status: {rate:.0f} cycles/s, latency p99 {p99}, frames lost {self.frames_lost}, "
-            f"crc errors {counters.crc_errors}, invalid frames {self.frames_invalid}, "
-            f"watchdog trips {watchdog_trips}, reconnects {reconnects}"
+            f"crc errors {counters.crc_errors}, framing errors {counters.framing_errors}, "
+            f"bytes discarded {counters.bytes_discarded}, invalid frames {self.frames_invalid}, "
+            f"watchdog trips {watchdog_trips}, reconnects {reconnects}",
+            False,
         )
 
     def _fold_latencies(self) -> None:

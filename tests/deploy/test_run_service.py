@@ -2,8 +2,8 @@
 
 Each test runs the real CLI: a serial port that appears a second after the
 start, a SocketCAN interface that never does, a model the service's sandbox
-hides, a file that is no model, a port the device cgroup refuses, and the
-summary's header line.
+hides, a file that is no model, a port the device cgroup refuses, a port
+where another device talks, and the summary's header line.
 """
 
 from __future__ import annotations
@@ -12,8 +12,11 @@ import contextlib
 import errno
 import json
 import os
+import random
+import re
 import subprocess
 import sys
+import threading
 import time
 
 from run_process import PROC_TIMEOUT_S, PtyDevice, assert_refused
@@ -153,3 +156,35 @@ def test_summary_names_the_car_and_its_config_once(tmp_path, capsys):
     assert "car car" not in out
     with contextlib.suppress(FileNotFoundError):
         path.unlink()
+
+
+def test_bytes_that_are_no_frame_are_reported_as_a_wrong_port_or_baud(synthetic_table, tmp_path):
+    """Another device on the port: bytes arrive, none decodes; the status line says so."""
+    device = PtyDevice()
+    car = tmp_path / "car.toml"
+    car.write_text("[runtime]\nstatus_period_s = 0.5\n")
+    stop = threading.Event()
+
+    def chatter() -> None:  # an NMEA-like talker, with the odd zero byte a COBS decoder splits at
+        rng = random.Random(5)
+        while not stop.wait(0.01):
+            with contextlib.suppress(OSError):
+                os.write(device.master, bytes(rng.choice(b"$GPGGA,0123.\0\r\n") for _ in range(64)))
+            device.read(0)  # keep the pty's other direction drained
+
+    talker = threading.Thread(target=chatter, daemon=True)
+    talker.start()
+    try:
+        out = run_cli("run", "--model", synthetic_table, "--config", car, "--link",
+                      f"serial:{device.path}?baud=9600", "--duration", "2.5",
+                      timeout=PROC_TIMEOUT_S)  # fmt: skip
+    finally:
+        stop.set()
+        talker.join()
+        device.close()
+    assert out.returncode == 0, out.stderr
+    noise = [line for line in out.stderr.splitlines() if "no valid frame in" in line]
+    assert noise, out.stderr
+    assert "WARNING" in noise[0] and "9600 baud" in noise[0]
+    assert re.search(r"[1-9]\d* bytes discarded", noise[0]), noise[0]
+    assert "no valid sensor frame yet" not in out.stderr

@@ -1,15 +1,18 @@
-"""The run's figures: latency histograms, the status line, link counters summed over links."""
+"""The run's figures: latency histograms, the status line (noise named as such), link totals."""
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import re
+import threading
+import time
 
 import numpy as np
-from runtime_fakes import FakeLink, FakePort, frame, run_loop
+from runtime_fakes import FakeLink, FakePolicy, FakePort, frame, run_loop
 
 from echodrive.deploy.carconfig import CarConfig, RuntimeTiming
-from echodrive.deploy.runtime import RunLimits, StopReason
+from echodrive.deploy.runtime import ControlLoop, RunLimits, StopReason
 from echodrive.deploy.stats import LATENCY_MAX_US, LatencyHistogram, RunStats, add_counters
 from echodrive.firmware_bridge.host import LinkCounters
 
@@ -65,3 +68,45 @@ def test_summary_reports_every_link_counter_and_the_loops_figures():
     assert len(s["reconnects"]) == 1 and s["reconnects"][0]["duration_s"] is not None
     assert s["max_rss_mb"] > 0 and s["loop_cpu_s"] >= 0
     assert loop.summary(StopReason.ERROR, error="boom")["error"] == "boom"
+
+
+class NoisyLink(FakeLink):
+    """A port that is not the microcontroller's: every recv, bytes the decoder throws away."""
+
+    def recv(self, timeout: float):
+        time.sleep(min(timeout, 0.005))
+        c = self.counters
+        self.counters = dataclasses.replace(
+            c, bytes_discarded=c.bytes_discarded + 40, framing_errors=c.framing_errors + 1,
+            frames_rejected=c.frames_rejected + 1,
+        )  # fmt: skip
+        return None
+
+
+def test_input_without_a_valid_frame_is_named_a_wrong_port_or_baud(caplog):
+    timing = RuntimeTiming(status_period_s=0.1)
+    link = NoisyLink([], [])
+    url = "serial:/dev/ttyUSB0?baud=9600"
+    loop = ControlLoop(FakePolicy(), url, CarConfig(timing=timing), lambda _url: link)
+    with caplog.at_level(logging.INFO, logger="echodrive.deploy.runtime"), loop:
+        loop.run(threading.Event(), RunLimits(duration_s=0.45))
+    status = [r for r in caplog.records if r.getMessage().startswith("status:")]
+    assert len(status) >= 3
+    for record in status:
+        text = record.getMessage()
+        assert record.levelno == logging.WARNING
+        assert "no valid frame in 0.1 s, yet input arrives" in text, text
+        discarded = int(re.search(r"(\d+) bytes discarded", text).group(1))
+        framing = int(re.search(r"(\d+) framing errors", text).group(1))
+        assert discarded == 40 * framing > 0  # this window's counts, not the run's
+        assert "9600 baud" in text and "115200" in text and "/dev/ttyUSB0" in text
+    # The plain "no frame yet" warning is not said beside it: that would read as silence.
+    assert not any("no valid sensor frame yet" in r.getMessage() for r in caplog.records)
+
+
+def test_the_status_line_counts_framing_errors_and_discarded_bytes():
+    stats = RunStats()
+    counters = LinkCounters(framing_errors=42, bytes_discarded=13616, frames_received=5)
+    line, noise_only = stats.status_line(10.0, counters, 0, 0)
+    assert not noise_only  # valid messages came too
+    assert "framing errors 42" in line and "bytes discarded 13616" in line
