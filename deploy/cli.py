@@ -53,7 +53,8 @@ def register(subparsers) -> None:
         "run",
         help="drive the car: sensor frames in, policy, motor commands out",
         description="Run an exported policy against the microcontroller link until "
-        "SIGINT/SIGTERM (or --max-steps / --duration). Motors get STOP on every exit path. "
+        "SIGINT, SIGTERM, SIGHUP, SIGQUIT or SIGPIPE (or --max-steps / --duration). Motors get "
+        "STOP on every exit path. "
         "Exit 0 on a requested stop, 2 on bad input (model, config, link URL, a port that "
         "cannot be opened), 1 on an unexpected error. docs/runtime.md has the details.",
     )
@@ -108,15 +109,31 @@ def _print_help(parser: argparse.ArgumentParser) -> int:
     return 2
 
 
+#: Signals that end a run as a requested stop (STOP, the telemetry's ``end``
+#: record, the summary, exit 0): SIGINT is Ctrl-C and SIGTERM systemd's stop;
+#: SIGHUP comes when the terminal of a run by hand goes (an SSH session that
+#: drops), SIGQUIT from Ctrl-\, SIGPIPE when whoever reads our output has gone
+#: (Python ignores it by default, so a closed pipe would otherwise go unnoticed).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT, signal.SIGPIPE)
+
+
+class StopRequest(threading.Event):
+    """The run's stop flag, set by a signal handler; remembers the first signal's name."""
+
+    signal_name: str | None = None
+
+    def on_signal(self, signum: int, _frame) -> None:
+        name = signal.Signals(signum).name
+        if not self.is_set():
+            self.signal_name = name
+            log.info("%s received: stopping", name)
+        self.set()
+
+
 def run_command(args: argparse.Namespace) -> int:
     """Load config and model, open the link, drive; exit 0 on stop, 1 on a crash."""
-    stop = threading.Event()
-
-    def _on_signal(signum: int, _frame) -> None:
-        log.info("%s received: stopping", signal.Signals(signum).name)
-        stop.set()
-
-    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    stop = StopRequest()
+    previous = {s: signal.signal(s, stop.on_signal) for s in STOP_SIGNALS}
     try:
         return _drive(args, stop)
     finally:
@@ -124,7 +141,7 @@ def run_command(args: argparse.Namespace) -> int:
             signal.signal(signum, handler)
 
 
-def _drive(args: argparse.Namespace, stop: threading.Event) -> int:
+def _drive(args: argparse.Namespace, stop: StopRequest) -> int:
     from echodrive.atomic import write_json_atomic
     from echodrive.deploy.carconfig import load_car_config
     from echodrive.deploy.linkcheck import open_car_link
@@ -161,7 +178,9 @@ def _drive(args: argparse.Namespace, stop: threading.Event) -> int:
     finally:
         loop.close()  # STOP first, whatever happened
         summary = loop.summary(reason, error=error)
-        summary.update(start_s=start_s, ready_monotonic_s=t_start + start_s)
+        summary.update(
+            start_s=start_s, ready_monotonic_s=t_start + start_s, stop_signal=stop.signal_name
+        )
         _finish_files(args, telemetry, summary, write_json_atomic)
     log.info(
         "stopped (%s): %d cycles, %d frames lost, %d invalid, %d watchdog trips, %d reconnects",

@@ -190,8 +190,11 @@ def test_reconnects_within_a_second_after_the_port_returns(link_kind, synthetic_
 # -- signals, against a minimal device on a pty ---------------------------------------
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.parametrize(
+    "signum", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT, signal.SIGPIPE]
+)
 def test_signal_sends_stop_flushes_telemetry_and_exits_0(signum, synthetic_table, tmp_path):
+    """SIGHUP is an SSH session that dropped, SIGQUIT Ctrl-\\, SIGPIPE a reader gone."""
     device = PtyDevice()
     tel, summ = tmp_path / "t.jsonl", tmp_path / "s.json"
     cmd = echodrive("run", "--model", synthetic_table, "--link", f"serial:{device.path}",
@@ -214,6 +217,7 @@ def test_signal_sends_stop_flushes_telemetry_and_exits_0(signum, synthetic_table
     s = json.loads(summ.read_text())
     answered = [(int(c.action), c.answers_seq) for c in device.commands]
     assert s["stop_reason"] == "requested" and s["cycles"] >= 20, (s, answered)
+    assert s["stop_signal"] == signal.Signals(signum).name
     run = read_telemetry(tel).runs[0]
     assert len(run.t_s) == s["cycles"]
     assert run.events[-1]["kind"] == "end"
