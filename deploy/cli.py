@@ -75,7 +75,9 @@ def register(subparsers) -> None:
         help="if the port or CAN interface is not there yet (or busy), keep retrying with "
         "backoff instead of exiting 2, as after losing it while driving (the service does this)",
     )
-    run.add_argument("--config", help="car config TOML (default: built-in defaults)")
+    run.add_argument(
+        "--config", help="car config TOML (default, and with an empty value: built-in defaults)"
+    )
     run.add_argument("--telemetry", help="append per-cycle JSON-lines records to this file")
     run.add_argument("--max-steps", type=_positive_int, help="stop after N commands")
     run.add_argument("--duration", type=_positive_float, help="stop after S seconds")
@@ -132,6 +134,10 @@ class StopRequest(threading.Event):
 
 def run_command(args: argparse.Namespace) -> int:
     """Load config and model, open the link, drive; exit 0 on stop, 1 on a crash."""
+    import faulthandler
+
+    # A hang that systemd's watchdog ends (SIGABRT) leaves every thread's stack in the journal.
+    faulthandler.enable()
     stop = StopRequest()
     previous = {s: signal.signal(s, stop.on_signal) for s in STOP_SIGNALS}
     try:
@@ -147,10 +153,13 @@ def _drive(args: argparse.Namespace, stop: StopRequest) -> int:
     from echodrive.deploy.linkcheck import open_car_link
     from echodrive.deploy.policy import load_policy
     from echodrive.deploy.runtime import ControlLoop, RunLimits, StopReason
+    from echodrive.deploy.sdnotify import ServiceNotifier
     from echodrive.errors import ConfigError
     from echodrive.firmware_bridge.host import parse_link_url
 
     t_start = time.monotonic()
+    # systemd passes an unset ${ECHODRIVE_CONFIG} as one empty argument: that is no config.
+    args.config = args.config or None
     _check_visible_to_service(args)
     car = load_car_config(args.config)
     parse_link_url(args.link)  # a bad URL is reported before anything else happens
@@ -158,7 +167,15 @@ def _drive(args: argparse.Namespace, stop: StopRequest) -> int:
         raise ConfigError(f"--summary {args.summary}: folder does not exist")
     policy = load_policy(args.model, expected_layout=car.expected_layout())
     telemetry = _open_telemetry(args, car, policy.kind) if args.telemetry else None
-    loop = ControlLoop(policy, args.link, car, open_car_link, telemetry=telemetry)
+    notifier = ServiceNotifier.from_environment()
+    loop = ControlLoop(
+        policy,
+        args.link,
+        car,
+        open_car_link,
+        telemetry=telemetry,
+        liveness=None if notifier is None else lambda up: notifier.alive(up, args.link),
+    )
     try:
         # A LinkError (no port, busy, permission) exits 2 with nothing driven; with
         # --wait-for-link a port that is not there yet is waited for instead.
@@ -177,6 +194,9 @@ def _drive(args: argparse.Namespace, stop: StopRequest) -> int:
         log.critical("unexpected error, motors commanded STOP: %s", error, exc_info=True)
     finally:
         loop.close()  # STOP first, whatever happened
+        if notifier is not None:
+            notifier.stopping(reason.name.lower())
+            notifier.close()
         summary = loop.summary(reason, error=error)
         summary.update(
             start_s=start_s, ready_monotonic_s=t_start + start_s, stop_signal=stop.signal_name

@@ -114,6 +114,9 @@ class ControlLoop:
         open_link: ``url -> Link``; ``echodrive.firmware_bridge.host.open_link``
             on the car, a fake in unit tests.
         telemetry: optional per-cycle record writer.
+        liveness: called once per loop iteration with whether the link is up
+            (systemd's watchdog pings, :mod:`echodrive.deploy.sdnotify`); a
+            loop that hangs stops calling it.
     """
 
     def __init__(
@@ -124,8 +127,10 @@ class ControlLoop:
         open_link: Callable[[str], Link],
         *,
         telemetry: TelemetryWriter | None = None,
+        liveness: Callable[[bool], None] | None = None,
     ) -> None:
         self._policy = policy
+        self._liveness = liveness
         self._url = link_url
         self._timing = car.timing
         self._duty = car.wire_duty_permille
@@ -191,6 +196,8 @@ class ControlLoop:
                 reason = self._limit_reached(stop, limits)
                 if reason is not None:
                     return reason
+                if self._liveness is not None:
+                    self._liveness(self._link is not None)
                 if self._link is None:
                     self._try_reconnect(stop)
                 else:
