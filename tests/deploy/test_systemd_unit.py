@@ -1,21 +1,31 @@
 """The service files in deploy/systemd: a car that keeps trying, sees its files and its ports.
 
-``systemd-analyze verify`` (where installed) checks the unit and its CAN
-drop-in as systemd itself reads them, in a throw-away root; the rest checks
-what a unit file cannot say wrongly without the car noticing: the devices it
-may open, the restart policy, where the model must be, and the docs it names.
+``systemd-analyze verify`` checks the unit and its CAN drop-in as systemd
+itself reads them, in a throw-away root, and ``systemd-analyze security``
+rates its sandbox (.ci/system-packages.sh installs systemd, so CI never
+skips them); the rest checks what a unit file cannot say wrongly without the
+car noticing: the devices it may open, the watchdog and restart policy, the
+sandbox's holes for serial and CAN, where the model must be, the docs it
+names, and that a fresh install's command line drives.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
 import re
+import shlex
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+from run_process import PROC_TIMEOUT_S, PtyDevice
 
 import echodrive.deploy
+from echodrive.deploy.telemetry import read_telemetry
+from echodrive.testing.cli import cli_env
 
 SYSTEMD = Path(echodrive.deploy.__file__).parent / "systemd"
 DOCS = Path(__file__).resolve().parents[2] / "docs"
@@ -46,11 +56,55 @@ def values(unit: dict, section: str, key: str) -> list[str]:
 UNIT = parse_unit(SYSTEMD / "echodrive.service")
 
 
+#: Character-device majors of the serial drivers that load as modules when a
+#: board is plugged in (Linux's Documentation/admin-guide/devices.txt).
+USB_SERIAL_MAJORS = {"ttyUSB": 188, "ttyACM": 166}
+
+
 def test_the_gpio_uarts_and_usb_serial_ports_may_be_opened():
     assert values(UNIT, "Service", "DevicePolicy") == ["closed"]
     allowed = set(values(UNIT, "Service", "DeviceAllow"))
-    assert {f"char-{c} rw" for c in ("ttyUSB", "ttyACM", "ttyS", "ttyAMA")} <= allowed
+    assert {f"char-{c} rw" for c in ("ttyS", "ttyAMA")} <= allowed  # built into the Pi's kernel
     assert values(UNIT, "Service", "SupplementaryGroups") == ["dialout"]
+
+
+def test_usb_serial_ports_are_allowed_by_major_so_a_board_plugged_in_after_boot_opens():
+    """A name is resolved through /proc/devices when the unit starts, before usbserial or
+    cdc_acm may have loaded; a number needs no driver."""
+    allowed = set(values(UNIT, "Service", "DeviceAllow"))
+    for name, major in USB_SERIAL_MAJORS.items():
+        assert f"char-{major} rw" in allowed
+        assert not any(a.startswith(f"char-{name}") for a in allowed)
+
+
+def test_the_runtime_tells_systemd_it_is_ready_and_alive_and_is_restarted_when_it_hangs():
+    from echodrive.firmware_bridge.host.url import MAX_SETTLE_S
+
+    assert values(UNIT, "Service", "Type") == ["notify"]
+    assert values(UNIT, "Service", "NotifyAccess") == ["main"]
+    (watchdog,) = values(UNIT, "Service", "WatchdogSec")
+    # Longer than the longest blocking step of the loop: a reconnect that settles.
+    assert float(watchdog) > MAX_SETTLE_S
+    (start,) = values(UNIT, "Service", "TimeoutStartSec")
+    assert float(start) > MAX_SETTLE_S  # the first open may settle too, before READY
+    # on-failure restarts after a watchdog timeout as after a crash (systemd.service(5)).
+    assert values(UNIT, "Service", "Restart") == ["on-failure"]
+    assert values(UNIT, "Service", "WatchdogSignal") == []  # SIGABRT: faulthandler's stacks
+
+
+def test_the_sandbox_keeps_serial_socketcan_and_the_model_folder_working():
+    families = " ".join(values(UNIT, "Service", "RestrictAddressFamilies")).split()
+    assert set(families) == {"AF_UNIX", "AF_CAN"}  # the journal and sd_notify; SocketCAN
+    assert values(UNIT, "Service", "PrivateDevices") == []  # it would hide /dev/ttyUSB0
+    assert values(UNIT, "Service", "PrivateNetwork") == []  # it would hide can0
+    assert values(UNIT, "Service", "PrivateUsers") == []  # it would unmap the dialout group
+    hidden = " ".join(
+        values(UNIT, "Service", "InaccessiblePaths")
+        + values(UNIT, "Service", "TemporaryFileSystem")
+    )
+    for folder in ("/opt/echodrive", "/etc/echodrive", "/var/lib/echodrive", "/dev"):
+        assert folder not in hidden
+    assert values(UNIT, "Service", "SystemCallErrorNumber") == ["EPERM"]  # never SIGSYS
 
 
 def test_the_service_never_gives_up_and_waits_for_its_link_itself():
@@ -62,15 +116,21 @@ def test_the_service_never_gives_up_and_waits_for_its_link_itself():
     assert " run --wait-for-link " in exec_start
 
 
-def test_every_variable_of_execstart_is_set_in_the_env_file_to_a_visible_path():
-    (exec_start,) = values(UNIT, "Service", "ExecStart")
-    used = set(re.findall(r"\$\{(\w+)\}", exec_start))
-    env = dict(
+def env_example() -> dict[str, str]:
+    return dict(
         line.split("=", 1)
         for line in (SYSTEMD / "echodrive.env.example").read_text().splitlines()
         if line and not line.startswith("#")
     )
-    assert used == set(env)
+
+
+def test_every_variable_of_execstart_is_set_in_the_env_file_to_a_visible_path():
+    (exec_start,) = values(UNIT, "Service", "ExecStart")
+    used = set(re.findall(r"\$\{(\w+)\}", exec_start))
+    env = env_example()
+    defaults = dict(v.split("=", 1) for v in values(UNIT, "Service", "Environment"))
+    assert used == set(env) | set(defaults)
+    assert defaults == {"ECHODRIVE_CONFIG": ""}  # optional: the built-in car config
     hidden = ("/home", "/root", "/tmp", "/var/tmp", "/run/user")
     for name, value in env.items():
         if value.startswith("/"):
@@ -102,10 +162,28 @@ def test_can0_comes_up_at_boot_and_the_runtime_starts_after_it():
     assert device in " ".join(values(dropin, "Unit", "After"))
 
 
-@pytest.mark.skipif(
+NEEDS_SYSTEMD_ANALYZE = pytest.mark.skipif(
     shutil.which("systemd-analyze") is None or not UNIT_LIBRARY.is_dir(),
-    reason="needs systemd-analyze and the system's unit library",
+    reason="needs systemd-analyze and the system's unit library (bash .ci/system-packages.sh)",
 )
+SECURITY_TARGET = 4.0  # systemd-analyze's exposure, 0 (locked) .. 10 (exposed)
+
+
+@NEEDS_SYSTEMD_ANALYZE
+def test_systemd_analyze_rates_the_sandbox_at_most_4():
+    done = subprocess.run(
+        ["systemd-analyze", "security", "--offline=yes", str(SYSTEMD / "echodrive.service")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    match = re.search(r"Overall exposure level for echodrive.service: ([\d.]+)", done.stdout)
+    assert match, done.stdout + done.stderr
+    assert float(match.group(1)) <= SECURITY_TARGET, done.stdout
+
+
+@NEEDS_SYSTEMD_ANALYZE
 def test_systemd_analyze_verify_accepts_the_unit_and_its_can_dropin(tmp_path):
     root = tmp_path / "root"
     shutil.copytree(UNIT_LIBRARY, root / UNIT_LIBRARY.relative_to("/"), symlinks=True)
@@ -125,3 +203,42 @@ def test_systemd_analyze_verify_accepts_the_unit_and_its_can_dropin(tmp_path):
         check=False,
     )
     assert done.returncode == 0 and done.stderr.strip() == "", done.stderr
+
+
+def execstart_argv(unit: dict, env_file: dict[str, str]) -> list[str]:
+    """ExecStart's words as systemd expands them: ``${NAME}`` is one word, empty if unset;
+    Environment= first, then EnvironmentFile= over it (systemd.exec(5))."""
+    env = dict(v.split("=", 1) for v in values(unit, "Service", "Environment"))
+    env.update(env_file)
+    (exec_start,) = values(unit, "Service", "ExecStart")
+    return [
+        re.sub(r"\$\{(\w+)\}", lambda m: env.get(m.group(1), ""), w)
+        for w in shlex.split(exec_start)
+    ]
+
+
+def test_a_fresh_install_with_the_shipped_env_file_drives(synthetic_table, tmp_path):
+    """No car config installed (the env file leaves it unset): the built-in defaults drive."""
+    env = env_example()
+    assert "ECHODRIVE_CONFIG" not in env
+    env.update(ECHODRIVE_MODEL=str(synthetic_table), ECHODRIVE_TELEMETRY=str(tmp_path / "t.jsonl"),
+               ECHODRIVE_SUMMARY=str(tmp_path / "s.json"))  # fmt: skip
+    device = PtyDevice()
+    env["ECHODRIVE_LINK"] = f"serial:{device.path}"
+    argv = execstart_argv(UNIT, env)
+    assert argv[0] == "/opt/echodrive/venv/bin/echodrive" and argv[argv.index("--config") + 1] == ""
+    cmd = [sys.executable, "-m", "echodrive", *argv[1:], "--max-steps", "5"]
+    with open(tmp_path / "run.log", "wb") as log_file:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, env=cli_env())
+    try:
+        with contextlib.suppress(AssertionError):  # if it fails, exit code and log say why
+            device.drive(5, timeout_s=PROC_TIMEOUT_S)
+        code = proc.wait(timeout=PROC_TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        device.close()
+    assert code == 0, (tmp_path / "run.log").read_text()
+    assert json.loads((tmp_path / "s.json").read_text())["cycles"] == 5
+    assert read_telemetry(tmp_path / "t.jsonl").runs[0].header["car_config"] is None
