@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The car's install, checked the way a Raspberry Pi gets it: the wheel built as
-# docs/raspberry-pi.md says, installed with no extras into a fresh venv.
+# docs/raspberry-pi.md says (.ci/build_wheel.sh), installed with no extras into a fresh venv.
 #
 #   .ci/bare_install_check.sh FULL_VENV      (or ECHODRIVE_FULL_VENV=FULL_VENV)
 #
@@ -25,16 +25,11 @@ export SDL_VIDEODRIVER=dummy PYGAME_HIDE_SUPPORT_PROMPT=1 PIP_DISABLE_PIP_VERSIO
 
 work="$(mktemp -d "${TMPDIR:-/tmp}/echodrive-bare-XXXXXX")"
 emulator_pid=""
-had_build=0
-[[ -d build ]] && had_build=1
 cleanup() {
     if [[ -n "$emulator_pid" ]] && kill -0 "$emulator_pid" 2>/dev/null; then
         kill "$emulator_pid" 2>/dev/null || true
         wait "$emulator_pid" 2>/dev/null || true
     fi
-    # pip's in-tree build leaves build/ behind; stale files there would end up
-    # in the next wheel, so it goes unless it was here before.
-    [[ "$had_build" == 1 ]] || rm -rf "$repo/build"
     rm -rf "$work"
 }
 trap cleanup EXIT
@@ -46,9 +41,8 @@ quiet() { "$@" 2> >(grep -v "is ignored: it is neither a file nor a directory" >
 step() { echo "== bare install: $* ($((SECONDS - t0)) s)"; }
 fail() { echo "bare install check FAILED: $*" >&2; exit 1; }
 
-step "build the wheel (pip wheel --no-deps) and install it without extras"
-quiet "$full/bin/pip" wheel -q --no-deps -w "$work/dist" "$repo"
-wheel="$(ls "$work"/dist/echodrive-*.whl)"
+step "build the wheel from a clean tree (.ci/build_wheel.sh) and install it without extras"
+wheel="$(PYTHON="$full/bin/python" bash .ci/build_wheel.sh "$work/dist" | tail -1)"
 python3 -m venv "$work/bare"
 bare="$work/bare/bin"
 quiet "$bare/pip" install -q "$wheel"
