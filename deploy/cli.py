@@ -54,7 +54,7 @@ def register(subparsers) -> None:
         help="drive the car: sensor frames in, policy, motor commands out",
         description="Run an exported policy against the microcontroller link until "
         "SIGINT, SIGTERM, SIGHUP, SIGQUIT or SIGPIPE (or --max-steps / --duration). Motors get "
-        "STOP on every exit path. "
+        "STOP on every exit path; SIGUSR1 reopens the --telemetry file (after logrotate). "
         "Exit 0 on a requested stop, 2 on bad input (model, config, link URL, a port that "
         "cannot be opened), 1 on an unexpected error. docs/runtime.md has the details.",
     )
@@ -120,9 +120,18 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT, si
 
 
 class StopRequest(threading.Event):
-    """The run's stop flag, set by a signal handler; remembers the first signal's name."""
+    """The run's stop flag, set by a signal handler; remembers the first signal's name.
+
+    SIGUSR1 asks the run's telemetry writer to reopen its path (after logrotate
+    moved the file); without a writer it is ignored, never the default's exit.
+    """
 
     signal_name: str | None = None
+    telemetry = None  # the run's TelemetryWriter, once open
+
+    def on_reopen(self, _signum: int, _frame) -> None:
+        if self.telemetry is not None:
+            self.telemetry.request_reopen()
 
     def on_signal(self, signum: int, _frame) -> None:
         name = signal.Signals(signum).name
@@ -134,12 +143,15 @@ class StopRequest(threading.Event):
 
 def run_command(args: argparse.Namespace) -> int:
     """Load config and model, open the link, drive; exit 0 on stop, 1 on a crash."""
+    import contextlib
     import faulthandler
 
     # A hang that systemd's watchdog ends (SIGABRT) leaves every thread's stack in the journal.
-    faulthandler.enable()
+    with contextlib.suppress(ValueError, OSError):  # a stderr with no file descriptor
+        faulthandler.enable()
     stop = StopRequest()
     previous = {s: signal.signal(s, stop.on_signal) for s in STOP_SIGNALS}
+    previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, stop.on_reopen)
     try:
         return _drive(args, stop)
     finally:
@@ -167,6 +179,7 @@ def _drive(args: argparse.Namespace, stop: StopRequest) -> int:
         raise ConfigError(f"--summary {args.summary}: folder does not exist")
     policy = load_policy(args.model, expected_layout=car.expected_layout())
     telemetry = _open_telemetry(args, car, policy.kind) if args.telemetry else None
+    stop.telemetry = telemetry
     notifier = ServiceNotifier.from_environment()
     loop = ControlLoop(
         policy,

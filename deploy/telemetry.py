@@ -10,9 +10,13 @@ SD card. After a power cut everything up to the last fsync is on disk and a
 torn last line is skipped by the reader (also one before a later run's
 header: the writer starts each run on a fresh line).
 
-The writer rotates its own file by size (FILE -> FILE.1 -> FILE.2 ..., the
-oldest deleted); the new file starts with the run's header again, marked with
-its ``part``, so every file reads on its own. A writer only appends to a file
+The writer rotates its own file by size (FILE -> FILE.rotated-1 ->
+FILE.rotated-2 ..., the oldest deleted: names logrotate never makes, so
+neither deletes the other's files); the new file starts with the run's header
+again, marked with its ``part``, so every file reads on its own. A file moved
+away behind the writer's back (``mv``, logrotate's default) is noticed within
+a second, or at once after :meth:`TelemetryWriter.request_reopen` (SIGUSR1),
+and writing goes on in a new file at the path. A writer only appends to a file
 that is empty or already holds telemetry records (a header, or the records of
 a run whose header was rotated away, as ``logrotate copytruncate`` leaves it),
 so a wrong ``--telemetry`` path cannot damage another file. The summary and
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import errno
 import json
+import logging
 import math
 import os
 import threading
@@ -38,6 +43,8 @@ from echodrive.atomic import fsync_folder
 from echodrive.errors import EchodriveError
 from echodrive.firmware_bridge.fields import MM_TO_M
 from echodrive.layout import ACTION_NAMES, NUM_SENSORS
+
+log = logging.getLogger(__name__)
 
 FORMAT_NAME = "echodrive-telemetry"
 FORMAT_VERSION = 1
@@ -99,8 +106,11 @@ def _check_appendable(path: Path) -> bool:
 
 
 def rotated_path(path: Path, index: int) -> Path:
-    """The ``index``-th rotated file of ``path`` (1 = the most recent): ``FILE.1``."""
-    return path.with_name(f"{path.name}.{index}")
+    """The ``index``-th file the writer rotated away (1 = the most recent): ``FILE.rotated-1``.
+
+    Not ``FILE.1``: that is logrotate's name, and each would delete the other's.
+    """
+    return path.with_name(f"{path.name}.rotated-{index}")
 
 
 class TelemetryWriter:
@@ -113,7 +123,7 @@ class TelemetryWriter:
         fsync_period_s: how often a background thread fsyncs [s]; 0 fsyncs
             after every record (strongest, slowest).
         max_bytes: rotate the file when it reaches this size [bytes]; 0 never.
-        keep_files: rotated files kept (``FILE.1`` .. ``FILE.keep_files``).
+        keep_files: rotated files kept (``FILE.rotated-1`` .. ``-keep_files``).
     """
 
     def __init__(
@@ -132,6 +142,8 @@ class TelemetryWriter:
         self._keep_files = keep_files
         self._fsync_every_record = fsync_period_s <= 0.0
         self._stop = threading.Event()
+        self._reopen = threading.Event()  # set from a signal handler: no lock taken there
+        self._stay_put = False  # a reopen failed: stay with the moved file until asked again
         self._lock = threading.Lock()
         self._header = {
             "type": "header",
@@ -179,8 +191,14 @@ class TelemetryWriter:
         record = {"type": "event", "t_s": round(t_s, 6), "kind": kind, **fields}
         self._write(json.dumps(record, separators=(",", ":")) + "\n")
 
+    def request_reopen(self) -> None:
+        """Reopen the path before the next record (SIGUSR1 after a rotation); signal-safe."""
+        self._reopen.set()
+
     def _write(self, line: str) -> None:
         with self._lock:
+            if self._reopen.is_set() or (self._fsync_every_record and self._moved_locked()):
+                self._reopen_locked()
             self._fh.write(line)
             if self._fsync_every_record:
                 os.fsync(self._fh.fileno())
@@ -217,8 +235,39 @@ class TelemetryWriter:
         self.part += 1
         self._open_locked()
 
+    def _moved_locked(self) -> bool:
+        """True if the path no longer names the open file (moved or deleted)."""
+        if self._stay_put:
+            return False
+        try:
+            st = os.stat(self.path)
+        except FileNotFoundError:
+            return True
+        mine = os.fstat(self._fh.fileno())
+        return (st.st_dev, st.st_ino) != (mine.st_dev, mine.st_ino)
+
+    def _reopen_locked(self) -> None:
+        """Finish the open file and go on at the path (a fresh file: the next part)."""
+        self._reopen.clear()
+        self._stay_put = False
+        if not self._moved_locked():
+            return  # a SIGUSR1 with nothing moved: keep appending
+        old, old_bytes = self._fh, self._bytes
+        old.flush()
+        os.fsync(old.fileno())
+        self.part += 1
+        try:
+            self._open_locked()
+        except TelemetryFormatError as exc:  # the car drives on; records go where they went
+            self._fh, self._bytes, self.part = old, old_bytes, self.part - 1
+            self._stay_put = True
+            log.warning("telemetry: %s was moved away but cannot be reopened: %s", self.path, exc)
+            return
+        old.close()
+        log.info("telemetry: %s was moved away; writing on in a new file there", self.path)
+
     def _shift_files(self) -> None:
-        """FILE -> FILE.1 -> FILE.2 ... ; the oldest kept file is replaced (deleted)."""
+        """FILE -> FILE.rotated-1 -> -2 ... ; the oldest kept file is replaced (deleted)."""
         try:
             for index in range(self._keep_files, 0, -1):
                 source = self.path if index == 1 else rotated_path(self.path, index - 1)
@@ -235,6 +284,9 @@ class TelemetryWriter:
             with self._lock:
                 if self._fh.closed:
                     return
+                if self._reopen.is_set() or self._moved_locked():
+                    self._reopen_locked()  # fsynced the old file; the new one is next time
+                    continue
                 fd = self._fh.fileno()
             try:
                 os.fsync(fd)  # outside the lock: the loop keeps writing meanwhile

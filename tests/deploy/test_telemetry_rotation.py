@@ -3,11 +3,15 @@
 The case that put a service into a crash loop: ``logrotate copytruncate``
 empties the file while the runtime keeps appending, so the file starts with a
 ``cycle`` record; the next start must append to it, and the reader must read it.
+logrotate's default renames the file instead: the writer must notice (or be
+told by SIGUSR1) and start a new file at the path, and the two rotations'
+file names must never collide.
 """
 
 from __future__ import annotations
 
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -131,3 +135,71 @@ def test_the_plot_title_leaves_out_temporary_paths():
     assert "1970-01-01 00:00 UTC" in title and "1,000 cycles" in title
     real = plot_title({**header, "link": "can:socketcan:can0"}, 5)
     assert "over CAN (socketcan) can0" in real
+
+
+def _seqs(*files) -> list[int]:
+    return [int(s) for f in files for run in read_telemetry(f).runs for s in run.seq]
+
+
+@pytest.mark.parametrize("fsync_period_s", [0.05, 0.0])
+def test_a_file_moved_away_is_noticed_and_a_new_file_started_at_the_path(tmp_path, fsync_period_s):
+    """logrotate's default (and ``mv``) renames the file; the writer must not follow it."""
+    path, moved = tmp_path / "telemetry.jsonl", tmp_path / "telemetry.jsonl.1"
+    with TelemetryWriter(path, {"model": "m"}, fsync_period_s=fsync_period_s) as tel:
+        _cycles(tel, 0, 10)
+        path.rename(moved)
+        deadline, i = time.monotonic() + 10.0, 10
+        while not path.exists():  # the fsync thread checks every period; period 0: every record
+            assert time.monotonic() < deadline, "the moved file was never noticed"
+            _cycles(tel, i, 1)
+            i += 1
+            time.sleep(0.005)
+        _cycles(tel, i, 20)
+        assert tel.part == 2
+    (new_run,) = read_telemetry(path).runs
+    assert new_run.header["part"] == 2 and new_run.header["model"] == "m"
+    assert _seqs(moved, path) == list(range(i + 20))  # nothing lost, nothing twice
+
+
+def test_sigusr1s_reopen_request_follows_a_move_at_the_next_record(tmp_path):
+    path, moved = tmp_path / "t.jsonl", tmp_path / "t.jsonl-20250101"
+    with TelemetryWriter(path, {"model": "m"}, fsync_period_s=60.0) as tel:
+        _cycles(tel, 0, 5)
+        tel.request_reopen()  # nothing moved: the same file goes on, no new header
+        _cycles(tel, 5, 5)
+        assert tel.part == 1
+        path.rename(moved)
+        tel.request_reopen()
+        _cycles(tel, 10, 5)
+    assert _seqs(moved) == list(range(10)) and _seqs(path) == list(range(10, 15))
+
+
+def test_a_file_that_cannot_be_reopened_is_kept_and_the_run_goes_on(tmp_path):
+    folder = tmp_path / "logs"
+    folder.mkdir()
+    path = folder / "t.jsonl"
+    with TelemetryWriter(path, {"model": "m"}, fsync_period_s=60.0) as tel:
+        _cycles(tel, 0, 3)
+        path.rename(tmp_path / "kept.jsonl")
+        folder.rmdir()  # the folder itself is gone: nowhere to reopen
+        tel.request_reopen()
+        _cycles(tel, 3, 3)
+        assert tel.part == 1
+    assert _seqs(tmp_path / "kept.jsonl") == list(range(6))
+
+
+def test_the_writers_rotation_never_touches_logrotates_files(tmp_path):
+    path = tmp_path / "telemetry.jsonl"
+    theirs = {
+        tmp_path / "telemetry.jsonl.1": b"logrotate's first\n",
+        tmp_path / "telemetry.jsonl.2.gz": b"\x1f\x8b compressed\n",
+        tmp_path / "telemetry.jsonl-20250101": b"dateext\n",
+    }
+    for file, data in theirs.items():
+        file.write_bytes(data)
+    with TelemetryWriter(path, {"model": "m"}, max_bytes=2_000, keep_files=2) as tel:
+        _cycles(tel, 0, 200)
+        assert tel.part > 3
+    assert all(file.read_bytes() == data for file, data in theirs.items())
+    ours = sorted(p.name for p in tmp_path.iterdir() if p not in theirs)
+    assert ours == ["telemetry.jsonl", "telemetry.jsonl.rotated-1", "telemetry.jsonl.rotated-2"]
