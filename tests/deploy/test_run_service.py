@@ -3,7 +3,8 @@
 Each test runs the real CLI: a serial port that appears a second after the
 start, a SocketCAN interface that never does, a model the service's sandbox
 hides, a file that is no model, a port the device cgroup refuses, a port
-where another device talks, and the summary's header line.
+where another device talks, a telemetry file logrotate moved away, and the
+summary's header line.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import json
 import os
 import random
 import re
+import signal
 import subprocess
 import sys
 import threading
@@ -21,7 +23,7 @@ import time
 
 from run_process import PROC_TIMEOUT_S, PtyDevice, assert_refused
 
-from echodrive.deploy.telemetry import TelemetryWriter
+from echodrive.deploy.telemetry import TelemetryWriter, read_telemetry
 from echodrive.layout import Action
 from echodrive.testing.cli import cli_env, run_cli
 
@@ -37,8 +39,11 @@ def test_a_serial_port_that_appears_later_is_waited_for_and_driven(synthetic_tab
     with open(log_path, "wb") as log_file:
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, env=cli_env())
     try:
-        time.sleep(1.0)  # the microcontroller powers up late
-        assert proc.poll() is None, log_path.read_text()
+        deadline = time.monotonic() + PROC_TIMEOUT_S
+        while "link not there yet" not in log_path.read_text():  # the board powers up late
+            assert proc.poll() is None and time.monotonic() < deadline, log_path.read_text()
+            time.sleep(0.05)
+        time.sleep(0.5)  # a few attempts in vain
         device = PtyDevice()
         os.symlink(device.path, late)
         device.drive(5, timeout_s=PROC_TIMEOUT_S)
@@ -188,3 +193,33 @@ def test_bytes_that_are_no_frame_are_reported_as_a_wrong_port_or_baud(synthetic_
     assert "WARNING" in noise[0] and "9600 baud" in noise[0]
     assert re.search(r"[1-9]\d* bytes discarded", noise[0]), noise[0]
     assert "no valid sensor frame yet" not in out.stderr
+
+
+def test_sigusr1_after_logrotate_moved_the_file_writes_on_in_a_new_one(synthetic_table, tmp_path):
+    device = PtyDevice()
+    tel, summ = tmp_path / "telemetry.jsonl", tmp_path / "s.json"
+    cmd = [sys.executable, "-m", "echodrive", "run", "--model", str(synthetic_table),
+           "--link", f"serial:{device.path}", "--telemetry", str(tel), "--summary", str(summ)]  # fmt: skip
+    with open(tmp_path / "run.log", "wb") as log_file:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, env=cli_env())
+    try:
+        device.drive(10)
+        tel.rename(tmp_path / "telemetry.jsonl.1")  # what logrotate does without copytruncate
+        proc.send_signal(signal.SIGUSR1)  # ... and its postrotate: systemctl kill -s USR1
+        device.drive(10)
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout=PROC_TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        device.close()
+    log = (tmp_path / "run.log").read_text()
+    assert code == 0, log
+    assert "was moved away; writing on in a new file there" in log
+    (old,) = read_telemetry(tmp_path / "telemetry.jsonl.1").runs
+    (new,) = read_telemetry(tel).runs
+    assert old.header["model"] == new.header["model"] and new.header["part"] == 2
+    assert new.events[-1]["kind"] == "end"
+    assert len(old.t_s) >= 9 and len(new.t_s) >= 1  # the 10th record may follow the move
+    assert len(old.t_s) + len(new.t_s) == json.loads(summ.read_text())["cycles"]
