@@ -10,9 +10,11 @@ EACCES or EPERM is explained by the link itself
 console or mode).
 
 :func:`is_transient` says which open failures may pass by themselves (a port
-not plugged in yet, can0 not up yet, a port busy for a moment, but never a
-refusal); with ``--wait-for-link`` the runtime retries those with the
-reconnect backoff. The stdlib only: this is on the car's path.
+not plugged in yet, can0 not up yet, a port busy for a moment) or by a reload
+of the unit (a device cgroup that was set up before the port's driver loaded),
+but not a refusal that only a change of configuration fixes (the user's
+groups, the serial console); with ``--wait-for-link`` the runtime retries
+those with the reconnect backoff. The stdlib only: this is on the car's path.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from pathlib import Path
 
 from echodrive.errors import ConfigError, LinkError
 from echodrive.firmware_bridge.host import Link, LinkUrl, open_link, parse_link_url
+from echodrive.firmware_bridge.host.access import port_access
 from echodrive.firmware_bridge.wire import DEFAULT_BAUD, DEFAULT_BITRATE, LinkKind
 
 SYS_CLASS_NET = Path("/sys/class/net")
@@ -47,9 +50,44 @@ def errno_of(exc: BaseException | None) -> int | None:
     return None
 
 
-def is_transient(exc: LinkError) -> bool:
-    """True if waiting may fix this open failure (see :data:`TRANSIENT_ERRNOS`)."""
-    return errno_of(exc) in TRANSIENT_ERRNOS
+def is_transient(exc: LinkError, url: str | LinkUrl | None = None) -> bool:
+    """True if waiting may fix this open failure: see :data:`TRANSIENT_ERRNOS`, and a
+    refusal by the kernel's device cgroup (EPERM on a port whose file permissions
+    allow this process: :func:`refused_by_device_cgroup`), which a reload or
+    restart of the unit cures when its DeviceAllow= names a driver loaded late."""
+    number = errno_of(exc)
+    if number in TRANSIENT_ERRNOS:
+        return True
+    return number == errno.EPERM and url is not None and refused_by_device_cgroup(url)
+
+
+def refused_by_device_cgroup(url: str | LinkUrl) -> bool:
+    """True if the URL's port file lets this process read and write it (so an EPERM
+    opening it came from the device cgroup, not from the file's permissions)."""
+    try:
+        parsed = url if isinstance(url, LinkUrl) else parse_link_url(url)
+    except ConfigError:
+        return False
+    if parsed.kind not in (LinkKind.SERIAL, LinkKind.CAN_SLCAN):
+        return False
+    found = port_access(parsed.channel)
+    return found is not None and found.file_access_ok
+
+
+def _device_cgroup_note(url: LinkUrl) -> str:
+    """Why a unit that allows the port's class may still refuse it, and the cure."""
+    try:
+        major = os.major(os.stat(url.channel).st_rdev)
+    except OSError:
+        major = None
+    number = f"char-{major}" if major else "char-MAJOR"
+    return (
+        f". If the unit already names this device's class, systemd looked the name up in "
+        "/proc/devices when the unit started, before the driver was loaded (a board plugged "
+        f"in after boot): allow its major number instead, DeviceAllow={number} rw (the shipped "
+        "unit does so for ttyUSB and ttyACM); systemctl daemon-reload or a restart applies "
+        "it, and --wait-for-link keeps retrying meanwhile"
+    )
 
 
 def open_car_link(url: str | LinkUrl, *, sys_net: Path = SYS_CLASS_NET) -> Link:
@@ -63,7 +101,12 @@ def open_car_link(url: str | LinkUrl, *, sys_net: Path = SYS_CLASS_NET) -> Link:
     parsed = url if isinstance(url, LinkUrl) else parse_link_url(url)
     if parsed.kind is LinkKind.CAN_SOCKETCAN:
         _check_socketcan(parsed, sys_net)
-    return open_link(parsed)
+    try:
+        return open_link(parsed)
+    except LinkError as exc:
+        if errno_of(exc) == errno.EPERM and refused_by_device_cgroup(parsed):
+            raise LinkError(f"{exc}{_device_cgroup_note(parsed)}") from exc
+        raise
 
 
 def _check_socketcan(url: LinkUrl, sys_net: Path) -> None:

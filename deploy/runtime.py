@@ -151,13 +151,14 @@ class ControlLoop:
 
         A LinkError here is the user's to fix (exit 2), unless ``wait`` is set
         and waiting may fix it (:func:`~echodrive.deploy.linkcheck.is_transient`:
-        no port yet, can0 down, busy): then :meth:`run` retries it with the
-        reconnect backoff, as for a port that vanished while driving.
+        no port yet, can0 down, busy, a stale device cgroup): then :meth:`run`
+        retries it with the reconnect backoff, as for a port that vanished while
+        driving.
         """
         try:
             self._link = self._open_link(self._url)
         except LinkError as exc:
-            if not (wait and is_transient(exc)):
+            if not (wait and is_transient(exc, self._url)):
                 raise
             self._t0 = time.monotonic()
             self.reconnector.lost(0.0, str(exc), at_start=True)

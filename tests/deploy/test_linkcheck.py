@@ -108,9 +108,7 @@ def test_socketcan_that_is_up_is_opened(tmp_path, monkeypatch):
     assert opened == ["can:socketcan:can0"]
 
 
-def test_a_port_refused_with_eperm_is_reported_as_a_cgroup_denial_and_not_waited_for(
-    tmp_path, monkeypatch
-):
+def test_a_port_refused_by_the_device_cgroup_is_explained_and_waited_for(tmp_path, monkeypatch):
     """Root (CI) passes every file-permission check, so EPERM can only be the cgroup's."""
     port = tmp_path / "ttyFAKE0"
     port.write_bytes(b"")
@@ -125,7 +123,36 @@ def test_a_port_refused_with_eperm_is_reported_as_a_cgroup_denial_and_not_waited
         open_car_link(f"serial:{port}")
     assert str(info.value).startswith(f"cannot open serial:{port}: EPERM: ")
     assert "device cgroup" in str(info.value) and "usermod" not in str(info.value)
-    assert linkcheck.errno_of(info.value) == errno.EPERM and not is_transient(info.value)
+    # A unit naming the class resolved it before a late driver loaded: a reload cures it.
+    assert "before the driver was loaded" in str(info.value) and "DeviceAllow=char-" in str(
+        info.value
+    )
+    assert linkcheck.errno_of(info.value) == errno.EPERM
+    assert is_transient(info.value, f"serial:{port}")  # --wait-for-link retries it
+    assert not is_transient(info.value)  # ... and without the port to examine, it does not
+
+
+def test_a_refusal_by_the_device_cgroup_is_retried_by_wait_for_link_until_it_opens(
+    tmp_path, monkeypatch
+):
+    """systemctl daemon-reload re-resolves the unit's DeviceAllow=: the next attempt opens."""
+    port = tmp_path / "ttyUSB0"
+    port.write_bytes(b"")
+    url = f"serial:{port}"
+    fake = FakePort([frame(1), frame(2)], fail_first=3, open_errno=errno.EPERM)
+    loop = ControlLoop(FakePolicy(), url, FAST_CAR, fake)
+    with pytest.raises(LinkError):
+        loop.open()  # by hand, without --wait-for-link: exit 2
+    fake = FakePort([frame(1), frame(2)], fail_first=3, open_errno=errno.EPERM)
+    loop = ControlLoop(FakePolicy(), url, FAST_CAR, fake)
+    loop.open(wait=True)
+    try:
+        assert loop.run(threading.Event(), RunLimits(max_steps=2)) is StopReason.MAX_STEPS
+    finally:
+        loop.close()
+    assert [ok for _, ok in fake.opens] == [False] * 3 + [True]
+    (wait,) = loop.reconnector.history
+    assert wait.reason.startswith("at start:") and wait.duration_s is not None
 
 
 def test_the_car_reads_a_ports_device_class_from_proc_devices(tmp_path):
