@@ -1,8 +1,12 @@
 #!/usr/bin/env bash
 # System packages the test suite needs beyond Python: the AVR toolchain and
-# simavr for the firmware-in-the-loop tests. Debian/Ubuntu; fails loudly.
+# simavr for the firmware-in-the-loop tests; systemd for `systemd-analyze
+# verify` and `security` on the service's unit (tests/deploy/test_systemd_unit.py);
+# qemu-user-static and debootstrap for the arm64 check (.ci/arm64_check.sh).
+# Debian/Ubuntu; fails loudly.
 set -euo pipefail
-PACKAGES=(gcc-avr avr-libc avrdude simavr libsimavr-dev libelf-dev pkg-config gcc make)
+PACKAGES=(gcc-avr avr-libc avrdude simavr libsimavr-dev libelf-dev pkg-config gcc make
+    systemd qemu-user-static debootstrap)
 missing=()
 for p in "${PACKAGES[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
