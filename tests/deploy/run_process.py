@@ -1,7 +1,8 @@
 """Helpers of the tests that run ``echodrive run`` as a process.
 
 :class:`PtyDevice` is the smallest honest device: sensor frames out, motor
-commands in, over a pty. :func:`assert_refused` checks a bad-input exit.
+commands in, over a pty. :func:`runtime_process` starts the runtime and
+never leaves it running; :func:`assert_refused` checks a bad-input exit.
 """
 
 from __future__ import annotations
@@ -12,14 +13,34 @@ import select
 import subprocess
 import time
 import tty
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
 
 from runtime_fakes import frame
 
 from echodrive.firmware_bridge.codec.serial_codec import encode
 from echodrive.firmware_bridge.codec.serial_decoder import FrameDecoder
 from echodrive.firmware_bridge.messages import MotorCommand
+from echodrive.testing.cli import cli_env
 
 PROC_TIMEOUT_S = 90.0  # [s] generous: two shared CPU cores
+
+
+@contextlib.contextmanager
+def runtime_process(
+    cmd: Sequence[str | Path], log_path: Path, env: Mapping[str, str] | None = None
+) -> Iterator[subprocess.Popen]:
+    """``cmd`` (an ``echodrive run``) as a child, stderr to ``log_path``; killed if still running."""
+    with open(log_path, "wb") as log_file:
+        proc = subprocess.Popen(
+            [str(c) for c in cmd], stdout=subprocess.DEVNULL, stderr=log_file, env=env or cli_env()
+        )
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
 def assert_refused(out: subprocess.CompletedProcess, *needles: str) -> str:
@@ -76,3 +97,9 @@ class PtyDevice:
         for fd in (self.master, self._slave):
             with contextlib.suppress(OSError):
                 os.close(fd)
+
+    def __enter__(self) -> PtyDevice:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

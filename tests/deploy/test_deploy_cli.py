@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from run_process import PtyDevice, assert_refused
+from run_process import PtyDevice, assert_refused, runtime_process
 from runtime_fakes import FakePolicy, FakePort, frame
 
 from echodrive.deploy.carconfig import CarConfig
@@ -195,22 +195,15 @@ def test_reconnects_within_a_second_after_the_port_returns(link_kind, synthetic_
 )
 def test_signal_sends_stop_flushes_telemetry_and_exits_0(signum, synthetic_table, tmp_path):
     """SIGHUP is an SSH session that dropped, SIGQUIT Ctrl-\\, SIGPIPE a reader gone."""
-    device = PtyDevice()
     tel, summ = tmp_path / "t.jsonl", tmp_path / "s.json"
-    cmd = echodrive("run", "--model", synthetic_table, "--link", f"serial:{device.path}",
-                    "--telemetry", tel, "--summary", summ)  # fmt: skip
-    with open(tmp_path / "run.log", "wb") as log_file:
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, env=cli_env())
-    try:
-        device.drive(20)
-        proc.send_signal(signum)
-        code = proc.wait(timeout=10)
-        device.read(0.2)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        device.close()
+    with PtyDevice() as device:
+        cmd = echodrive("run", "--model", synthetic_table, "--link", f"serial:{device.path}",
+                        "--telemetry", tel, "--summary", summ)  # fmt: skip
+        with runtime_process(cmd, tmp_path / "run.log") as proc:
+            device.drive(20)
+            proc.send_signal(signum)
+            code = proc.wait(timeout=10)
+            device.read(0.2)
     assert code == 0
     last = device.commands[-1]
     assert last.action == Action.STOP and (last.left_permille, last.right_permille) == (0, 0)
@@ -237,21 +230,14 @@ def test_car_without_the_training_stack_runs(synthetic_table, tmp_path):
         "from echodrive.cli import main\n"
         "sys.exit(main(sys.argv[1:]))\n"
     )
-    device = PtyDevice()
-    cmd = [sys.executable, "-c", code, "run", "--model", str(synthetic_table),
-           "--link", f"serial:{device.path}", "--max-steps", "5"]  # fmt: skip
     log_path = tmp_path / "run.log"
-    with open(log_path, "wb") as log_file:
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, env=cli_env())
-    try:
-        with contextlib.suppress(AssertionError):  # if it fails, exit code and log say why
-            device.drive(5, timeout_s=30)
-        code_ = proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        device.close()
+    with PtyDevice() as device:
+        cmd = [sys.executable, "-c", code, "run", "--model", str(synthetic_table),
+               "--link", f"serial:{device.path}", "--max-steps", "5"]  # fmt: skip
+        with runtime_process(cmd, log_path) as proc:
+            with contextlib.suppress(AssertionError):  # if it fails, exit code and log say why
+                device.drive(5, timeout_s=30)
+            code_ = proc.wait(timeout=30)
     assert code_ == 0, log_path.read_text()
     assert device.commands[-1].action == Action.STOP
 

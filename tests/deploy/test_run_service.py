@@ -16,16 +16,15 @@ import os
 import random
 import re
 import signal
-import subprocess
 import sys
 import threading
 import time
 
-from run_process import PROC_TIMEOUT_S, PtyDevice, assert_refused
+from run_process import PROC_TIMEOUT_S, PtyDevice, assert_refused, runtime_process
 
 from echodrive.deploy.telemetry import TelemetryWriter, read_telemetry
 from echodrive.layout import Action
-from echodrive.testing.cli import cli_env, run_cli
+from echodrive.testing.cli import run_cli
 
 
 def test_a_serial_port_that_appears_later_is_waited_for_and_driven(synthetic_table, tmp_path):
@@ -35,25 +34,15 @@ def test_a_serial_port_that_appears_later_is_waited_for_and_driven(synthetic_tab
            str(synthetic_table), "--link", f"serial:{late}", "--max-steps", "5",
            "--summary", str(summ), "--duration", "60"]  # fmt: skip
     log_path = tmp_path / "run.log"
-    device = None
-    with open(log_path, "wb") as log_file:
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, env=cli_env())
-    try:
+    with PtyDevice() as device, runtime_process(cmd, log_path) as proc:
         deadline = time.monotonic() + PROC_TIMEOUT_S
         while "link not there yet" not in log_path.read_text():  # the board powers up late
             assert proc.poll() is None and time.monotonic() < deadline, log_path.read_text()
             time.sleep(0.05)
         time.sleep(0.5)  # a few attempts in vain
-        device = PtyDevice()
         os.symlink(device.path, late)
         device.drive(5, timeout_s=PROC_TIMEOUT_S)
         code = proc.wait(timeout=PROC_TIMEOUT_S)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        if device is not None:
-            device.close()
     log = log_path.read_text()
     assert code == 0, log
     assert "link not there yet" in log and "does not exist" in log
@@ -196,24 +185,17 @@ def test_bytes_that_are_no_frame_are_reported_as_a_wrong_port_or_baud(synthetic_
 
 
 def test_sigusr1_after_logrotate_moved_the_file_writes_on_in_a_new_one(synthetic_table, tmp_path):
-    device = PtyDevice()
     tel, summ = tmp_path / "telemetry.jsonl", tmp_path / "s.json"
-    cmd = [sys.executable, "-m", "echodrive", "run", "--model", str(synthetic_table),
-           "--link", f"serial:{device.path}", "--telemetry", str(tel), "--summary", str(summ)]  # fmt: skip
-    with open(tmp_path / "run.log", "wb") as log_file:
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, env=cli_env())
-    try:
-        device.drive(10)
-        tel.rename(tmp_path / "telemetry.jsonl.1")  # what logrotate does without copytruncate
-        proc.send_signal(signal.SIGUSR1)  # ... and its postrotate: systemctl kill -s USR1
-        device.drive(10)
-        proc.send_signal(signal.SIGTERM)
-        code = proc.wait(timeout=PROC_TIMEOUT_S)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        device.close()
+    with PtyDevice() as device:
+        cmd = [sys.executable, "-m", "echodrive", "run", "--model", synthetic_table,
+               "--link", f"serial:{device.path}", "--telemetry", tel, "--summary", summ]  # fmt: skip
+        with runtime_process(cmd, tmp_path / "run.log") as proc:
+            device.drive(10)
+            tel.rename(tmp_path / "telemetry.jsonl.1")  # what logrotate does without copytruncate
+            proc.send_signal(signal.SIGUSR1)  # ... and its postrotate: systemctl kill -s USR1
+            device.drive(10)
+            proc.send_signal(signal.SIGTERM)
+            code = proc.wait(timeout=PROC_TIMEOUT_S)
     log = (tmp_path / "run.log").read_text()
     assert code == 0, log
     assert "was moved away; writing on in a new file there" in log

@@ -21,7 +21,7 @@ import threading
 import time
 
 import pytest
-from run_process import PROC_TIMEOUT_S, PtyDevice
+from run_process import PROC_TIMEOUT_S, PtyDevice, runtime_process
 from runtime_fakes import FAST_CAR, FakePolicy, FakePort, frame
 
 from echodrive.deploy.runtime import ControlLoop, RunLimits
@@ -128,16 +128,12 @@ def test_ready_once_the_late_port_is_up_pings_stop_while_frozen_and_stopping_at_
         {"NOTIFY_SOCKET": notify_socket.name, "WATCHDOG_USEC": str(int(WATCHDOG_S * 1e6))}
     )
     env.pop("WATCHDOG_PID", None)
-    device = None
-    with open(tmp_path / "run.log", "wb") as log_file:
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, env=env)
-    try:
+    with PtyDevice() as device, runtime_process(cmd, tmp_path / "run.log", env) as proc:
         extend = notify_socket.wait_for("EXTEND_TIMEOUT_USEC")
         assert extend["EXTEND_TIMEOUT_USEC"] == str(int(WATCHDOG_S * 1e6))
         time.sleep(0.6)
         assert notify_socket.times("READY") == []  # not ready while the port is missing
         assert any("waiting for the link" in m.get("STATUS", "") for _, m in notify_socket.messages)
-        device = PtyDevice()
         os.symlink(device.path, late)
         device.drive(5)
         ready = notify_socket.wait_for("READY")
@@ -153,12 +149,6 @@ def test_ready_once_the_late_port_is_up_pings_stop_while_frozen_and_stopping_at_
         proc.send_signal(signal.SIGTERM)
         code = proc.wait(timeout=10)
         device.read(0.2)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        if device is not None:
-            device.close()
     assert code == 0, (tmp_path / "run.log").read_text()
     assert notify_socket.wait_for("STOPPING")["STATUS"] == "stopping: requested"
     assert device.commands[-1].action == Action.STOP

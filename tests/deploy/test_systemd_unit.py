@@ -21,11 +21,10 @@ import sys
 from pathlib import Path
 
 import pytest
-from run_process import PROC_TIMEOUT_S, PtyDevice
+from run_process import PROC_TIMEOUT_S, PtyDevice, runtime_process
 
 import echodrive.deploy
 from echodrive.deploy.telemetry import read_telemetry
-from echodrive.testing.cli import cli_env
 
 SYSTEMD = Path(echodrive.deploy.__file__).parent / "systemd"
 DOCS = Path(__file__).resolve().parents[2] / "docs"
@@ -223,22 +222,16 @@ def test_a_fresh_install_with_the_shipped_env_file_drives(synthetic_table, tmp_p
     assert "ECHODRIVE_CONFIG" not in env
     env.update(ECHODRIVE_MODEL=str(synthetic_table), ECHODRIVE_TELEMETRY=str(tmp_path / "t.jsonl"),
                ECHODRIVE_SUMMARY=str(tmp_path / "s.json"))  # fmt: skip
-    device = PtyDevice()
-    env["ECHODRIVE_LINK"] = f"serial:{device.path}"
-    argv = execstart_argv(UNIT, env)
-    assert argv[0] == "/opt/echodrive/venv/bin/echodrive" and argv[argv.index("--config") + 1] == ""
-    cmd = [sys.executable, "-m", "echodrive", *argv[1:], "--max-steps", "5"]
-    with open(tmp_path / "run.log", "wb") as log_file:
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, env=cli_env())
-    try:
-        with contextlib.suppress(AssertionError):  # if it fails, exit code and log say why
-            device.drive(5, timeout_s=PROC_TIMEOUT_S)
-        code = proc.wait(timeout=PROC_TIMEOUT_S)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        device.close()
+    with PtyDevice() as device:
+        env["ECHODRIVE_LINK"] = f"serial:{device.path}"
+        argv = execstart_argv(UNIT, env)
+        assert argv[0] == "/opt/echodrive/venv/bin/echodrive"
+        assert argv[argv.index("--config") + 1] == ""
+        cmd = [sys.executable, "-m", "echodrive", *argv[1:], "--max-steps", "5"]
+        with runtime_process(cmd, tmp_path / "run.log") as proc:
+            with contextlib.suppress(AssertionError):  # if it fails, exit code and log say why
+                device.drive(5, timeout_s=PROC_TIMEOUT_S)
+            code = proc.wait(timeout=PROC_TIMEOUT_S)
     assert code == 0, (tmp_path / "run.log").read_text()
     assert json.loads((tmp_path / "s.json").read_text())["cycles"] == 5
     assert read_telemetry(tmp_path / "t.jsonl").runs[0].header["car_config"] is None
