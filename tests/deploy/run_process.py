@@ -2,7 +2,8 @@
 
 :class:`PtyDevice` is the smallest honest device: sensor frames out, motor
 commands in, over a pty. :func:`runtime_process` starts the runtime and
-never leaves it running; :func:`assert_refused` checks a bad-input exit.
+never leaves it running; :class:`NotifySocket` stands in for systemd's
+notify socket; :func:`assert_refused` checks a bad-input exit.
 """
 
 from __future__ import annotations
@@ -10,7 +11,9 @@ from __future__ import annotations
 import contextlib
 import os
 import select
+import socket
 import subprocess
+import threading
 import time
 import tty
 from collections.abc import Iterator, Mapping, Sequence
@@ -103,3 +106,43 @@ class PtyDevice:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class NotifySocket:
+    """A stand-in for systemd's notify socket: collects (time, {key: value}) datagrams."""
+
+    def __init__(self) -> None:
+        self.name = f"@echodrive-test-notify-{os.getpid()}-{id(self)}"
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self._sock.bind("\0" + self.name[1:])
+        self._sock.settimeout(0.05)
+        self.messages: list[tuple[float, dict[str, str]]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._collect, daemon=True)
+        self._thread.start()
+
+    def _collect(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self._sock.recv(4096)
+            except TimeoutError:
+                continue
+            fields = dict(line.split("=", 1) for line in data.decode().splitlines())
+            self.messages.append((time.monotonic(), fields))
+
+    def times(self, key: str, since: float = 0.0) -> list[float]:
+        return [t for t, m in self.messages if key in m and t >= since]
+
+    def wait_for(self, key: str, timeout_s: float = PROC_TIMEOUT_S) -> dict[str, str]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for _, m in self.messages:
+                if key in m:
+                    return m
+            time.sleep(0.02)
+        raise AssertionError(f"no {key} in {self.messages}")
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._sock.close()

@@ -14,14 +14,13 @@ import contextlib
 import itertools
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 
 import pytest
-from run_process import PROC_TIMEOUT_S, PtyDevice, runtime_process
+from run_process import NotifySocket, PtyDevice, runtime_process
 from runtime_fakes import FAST_CAR, FakePolicy, FakePort, frame
 
 from echodrive.deploy.runtime import ControlLoop, RunLimits
@@ -30,46 +29,6 @@ from echodrive.layout import Action
 from echodrive.testing.cli import cli_env
 
 WATCHDOG_S = 0.4  # [s] the WATCHDOG_USEC the tests give: a ping every 0.2 s
-
-
-class NotifySocket:
-    """A stand-in for systemd's notify socket: collects (time, {key: value}) datagrams."""
-
-    def __init__(self) -> None:
-        self.name = f"@echodrive-test-notify-{os.getpid()}-{id(self)}"
-        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self._sock.bind("\0" + self.name[1:])
-        self._sock.settimeout(0.05)
-        self.messages: list[tuple[float, dict[str, str]]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._collect, daemon=True)
-        self._thread.start()
-
-    def _collect(self) -> None:
-        while not self._stop.is_set():
-            try:
-                data = self._sock.recv(4096)
-            except TimeoutError:
-                continue
-            fields = dict(line.split("=", 1) for line in data.decode().splitlines())
-            self.messages.append((time.monotonic(), fields))
-
-    def times(self, key: str, since: float = 0.0) -> list[float]:
-        return [t for t, m in self.messages if key in m and t >= since]
-
-    def wait_for(self, key: str, timeout_s: float = PROC_TIMEOUT_S) -> dict[str, str]:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            for _, m in self.messages:
-                if key in m:
-                    return m
-            time.sleep(0.02)
-        raise AssertionError(f"no {key} in {self.messages}")
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join()
-        self._sock.close()
 
 
 @pytest.fixture
