@@ -82,8 +82,8 @@ def test_the_runtime_tells_systemd_it_is_ready_and_alive_and_is_restarted_when_i
     assert values(UNIT, "Service", "Type") == ["notify"]
     assert values(UNIT, "Service", "NotifyAccess") == ["main"]
     (watchdog,) = values(UNIT, "Service", "WatchdogSec")
-    # Longer than the longest blocking step of the loop: a reconnect that settles.
-    assert float(watchdog) > MAX_SETTLE_S
+    # Pings come every half period, each late by at most a reconnect that settles.
+    assert float(watchdog) / 2 > MAX_SETTLE_S
     (start,) = values(UNIT, "Service", "TimeoutStartSec")
     assert float(start) > MAX_SETTLE_S  # the first open may settle too, before READY
     # on-failure restarts after a watchdog timeout as after a crash (systemd.service(5)).
