@@ -14,30 +14,19 @@
 # times the two files. Exits non-zero at the first failure, naming the step.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-repo="$(pwd)"
-full="${1:-${ECHODRIVE_FULL_VENV:-}}"
-if [[ -z "$full" || ! -x "$full/bin/echodrive" ]]; then
-    echo "usage: $0 FULL_VENV  (a venv with echodrive[all] installed; or set ECHODRIVE_FULL_VENV)" >&2
-    exit 2
-fi
-full="$(cd "$full" && pwd)"
-export SDL_VIDEODRIVER=dummy PYGAME_HIDE_SUPPORT_PROMPT=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+# shellcheck source=.ci/desk.sh
+. .ci/desk.sh
+use_full_venv "${1:-${ECHODRIVE_FULL_VENV:-}}" \
+    "$0 FULL_VENV  (a venv with echodrive[all] installed; or set ECHODRIVE_FULL_VENV)"
 
 work="$(mktemp -d "${TMPDIR:-/tmp}/echodrive-bare-XXXXXX")"
-emulator_pid=""
 cleanup() {
-    if [[ -n "$emulator_pid" ]] && kill -0 "$emulator_pid" 2>/dev/null; then
-        kill "$emulator_pid" 2>/dev/null || true
-        wait "$emulator_pid" 2>/dev/null || true
-    fi
+    kill_emulator
     rm -rf "$work"
 }
 trap cleanup EXIT
 
 t0=$SECONDS
-# pip -q still warns about this machine's unreachable extra index folders; the
-# rest of its stderr stays.
-quiet() { "$@" 2> >(grep -v "is ignored: it is neither a file nor a directory" >&2); }
 step() { echo "== bare install: $* ($((SECONDS - t0)) s)"; }
 fail() { echo "bare install check FAILED: $*" >&2; exit 1; }
 
@@ -107,30 +96,11 @@ for algo in mlp-sarsa q-learning; do
 done
 models=("$work/model-mlp-sarsa/policy.onnx" "$work/model-q-learning/qtable.npz")
 
-start_emulator() {  # the full venv's emulator in lockstep on a pty; sets $link
-    "$full/bin/echodrive" emulate --mode lockstep --link-kind serial --seed 1 \
-        >"$work/emu.out" 2>"$work/emu.log" &
-    emulator_pid=$!
-    for _ in $(seq 1200); do  # numba may compile first: up to 120 s
-        [[ -s "$work/emu.out" ]] && break
-        kill -0 "$emulator_pid" 2>/dev/null || fail "the emulator exited: $(tail -5 "$work/emu.log")"
-        sleep 0.1
-    done
-    read -r kind path <"$work/emu.out" || fail "no announcement from the emulator"
-    [[ "$kind" == serial ]] || fail "unexpected emulator announcement: $kind $path"
-    link="serial:$path?baud=115200"
-}
-
-stop_emulator() {
-    kill "$emulator_pid" && wait "$emulator_pid" || true
-    emulator_pid=""
-}
-
 figures=()
 for model in "${models[@]}"; do
     name="$(basename "$model")"
     step "echodrive run $name for 3 s against the emulator"
-    start_emulator
+    start_emulator || fail "the emulator did not start"
     timeout 60 "$bare/echodrive" run --model "$model" --link "$link" --duration 3 \
         --telemetry "$work/$name.jsonl" --summary "$work/$name.json" 2>"$work/run.log" \
         || fail "echodrive run $name exited $?: $(tail -5 "$work/run.log")"

@@ -3,11 +3,11 @@
 # simavr for the firmware-in-the-loop tests; systemd for `systemd-analyze
 # verify` and `security` on the service's unit (tests/deploy/test_systemd_unit.py)
 # and, with python3-seccomp, its syscall filter (tests/deploy/test_service_sandbox.py);
-# qemu-user-static and debootstrap for the arm64 check (.ci/arm64_check.sh).
+# debootstrap for the arm64 check (.ci/arm64_check.sh; its qemu is Debian 13's).
 # Debian/Ubuntu; fails loudly.
 set -euo pipefail
 PACKAGES=(gcc-avr avr-libc avrdude simavr libsimavr-dev libelf-dev pkg-config gcc make
-    systemd python3-seccomp qemu-user-static debootstrap)
+    systemd python3-seccomp debootstrap)
 missing=()
 for p in "${PACKAGES[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
