@@ -21,6 +21,9 @@ use_full_venv() {
 }
 
 start_emulator() {
+    # Emptied here, not by the redirection below: the loop could otherwise read the
+    # last emulator's announcement before the new one's shell has truncated the file.
+    : >"$work/emu.out"
     "$full/bin/echodrive" emulate --mode lockstep --link-kind serial --seed 1 \
         >"$work/emu.out" 2>"$work/emu.log" &
     emulator_pid=$!
