@@ -125,7 +125,8 @@ for version in "${versions[@]}"; do
         rc=0
         arm_python "$cpu" "$site" -c 'import onnxruntime, numpy' >"$work/import.log" 2>&1 || rc=$?
         if [[ "$rc" != 0 ]]; then
-            why="$(grep -m1 '^qemu:' "$work/import.log" || tail -1 "$work/import.log")"
+            why="$(grep -m1 -E '^qemu:|compiled using NumPy|Error: ' "$work/import.log" \
+                || tail -1 "$work/import.log")"
             line="onnxruntime $version on $cpu: FAILED to import (exit $rc): $why"
             results+=("$line"); echo "$line"; failed=1; continue
         fi
