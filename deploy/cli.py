@@ -344,7 +344,7 @@ def summarize_command(args: argparse.Namespace) -> int:
     import json
 
     from echodrive.deploy.telemetry import read_telemetry
-    from echodrive.deploy.telemetry_report import plot_telemetry, summarize
+    from echodrive.deploy.telemetry_report import plot_telemetry, summarize, summary_text
     from echodrive.errors import ConfigError
 
     tel = read_telemetry(args.file)
@@ -359,54 +359,10 @@ def summarize_command(args: argparse.Namespace) -> int:
         print(json.dumps(out, indent=2))
     else:
         for r, s in zip(runs, summaries, strict=True):
-            print(_summary_text(tel.path, r.header, s))
+            print(summary_text(tel.path, r.header, s))
         if tel.torn_lines:
             print(f"note: {tel.torn_lines} incomplete record(s) (power cut or crash) skipped")
     if args.plot:
         plot_telemetry(runs[-1], args.plot)
         print(f"plot written to {args.plot}")
     return 0
-
-
-def _run_title(header: dict) -> str:
-    """Which model drove on which link with which car config, from a run's header."""
-    from echodrive.deploy.telemetry import CONTINUED_KEY
-
-    if header.get(CONTINUED_KEY):
-        return "a run whose header is in an earlier (rotated) file"
-    car = repr(header.get("car", "?"))
-    if "car_config" in header:
-        config = header["car_config"]
-        car += f" from {config}" if config else " (built-in config)"
-    part = f", part {header['part']}" if header.get("part", 1) > 1 else ""
-    return f"model {header.get('model', '?')} on {header.get('link', '?')}, car {car}{part}"
-
-
-def _summary_text(path, header: dict, s) -> str:
-    """The human-readable block of one run."""
-
-    def us(x: float | None) -> str:
-        return "n/a" if x is None else f"{x:.0f}"
-
-    total = max(1, s.cycles)
-    actions = "  ".join(f"{k} {100.0 * v / total:.1f}%" for k, v in s.action_counts.items())
-    lines = [
-        f"{path}: {_run_title(header)}",
-        f"  cycles           {s.cycles} in {s.duration_s:.2f} s ({s.cycle_rate_hz:.1f} Hz)",
-        f"  latency          p50 {us(s.latency_us_p50)} us, p99 {us(s.latency_us_p99)} us, "
-        f"max {us(s.latency_us_max)} us (frame received -> command sent)",
-        f"  frames missing   {s.frames_missing} (outside outages), invalid {s.invalid_frames}",
-        f"  watchdog trips   {s.watchdog_trips} (stopped {s.watchdog_stopped_s:.2f} s)",
-        f"  reconnects       {s.reconnects}",
-        f"  actions          {actions}",
-        "  closest reading  "
-        + ("n/a" if s.min_range_m is None else f"{s.min_range_m:.2f} m")
-        + f", no echo in {100.0 * s.no_echo_fraction:.1f}% of readings",
-    ]
-    if s.end is not None:
-        lines.append(
-            f"  runtime counters frames received {s.end.get('frames_received')}, "
-            f"lost {s.end.get('frames_lost')}, crc errors {s.end.get('crc_errors')}, "
-            f"stop reason {s.end.get('stop_reason')}"
-        )
-    return "\n".join(lines)

@@ -1,6 +1,7 @@
 """What ``echodrive telemetry summarize`` prints and plots for one run of a telemetry file.
 
-The figures come from the records alone (:func:`summarize`); the plot draws
+The figures come from the records alone (:func:`summarize`), the text block
+from those (:func:`summary_text`); the plot draws
 the seven ranges and the action over the device's own clock, which in a
 lockstep emulation is the simulated time (1,000 steps are 100 s of driving,
 however fast the host ran them).
@@ -124,6 +125,48 @@ def _link_words(link: str) -> str:
     if any(channel.startswith(t) for t in temporary):
         return f"a {kind} pty (the device emulator)"
     return f"{kind} {channel}" if channel else kind
+
+
+def run_title(header: dict) -> str:
+    """Which model drove on which link with which car config, from a run's header."""
+    if header.get(CONTINUED_KEY):
+        return "a run whose header is in an earlier (rotated) file"
+    car = repr(header.get("car", "?"))
+    if "car_config" in header:
+        config = header["car_config"]
+        car += f" from {config}" if config else " (built-in config)"
+    part = f", part {header['part']}" if header.get("part", 1) > 1 else ""
+    return f"model {header.get('model', '?')} on {header.get('link', '?')}, car {car}{part}"
+
+
+def summary_text(path, header: dict, s: TelemetrySummary) -> str:
+    """The human-readable block of one run (``echodrive telemetry summarize``)."""
+
+    def us(x: float | None) -> str:
+        return "n/a" if x is None else f"{x:.0f}"
+
+    total = max(1, s.cycles)
+    actions = "  ".join(f"{k} {100.0 * v / total:.1f}%" for k, v in s.action_counts.items())
+    lines = [
+        f"{path}: {run_title(header)}",
+        f"  cycles           {s.cycles} in {s.duration_s:.2f} s ({s.cycle_rate_hz:.1f} Hz)",
+        f"  latency          p50 {us(s.latency_us_p50)} us, p99 {us(s.latency_us_p99)} us, "
+        f"max {us(s.latency_us_max)} us (frame received -> command sent)",
+        f"  frames missing   {s.frames_missing} (outside outages), invalid {s.invalid_frames}",
+        f"  watchdog trips   {s.watchdog_trips} (stopped {s.watchdog_stopped_s:.2f} s)",
+        f"  reconnects       {s.reconnects}",
+        f"  actions          {actions}",
+        "  closest reading  "
+        + ("n/a" if s.min_range_m is None else f"{s.min_range_m:.2f} m")
+        + f", no echo in {100.0 * s.no_echo_fraction:.1f}% of readings",
+    ]
+    if s.end is not None:
+        lines.append(
+            f"  runtime counters frames received {s.end.get('frames_received')}, "
+            f"lost {s.end.get('frames_lost')}, crc errors {s.end.get('crc_errors')}, "
+            f"stop reason {s.end.get('stop_reason')}"
+        )
+    return "\n".join(lines)
 
 
 def plot_title(header: dict, cycles: int) -> str:
