@@ -1,7 +1,9 @@
 """Helpers of the tests that run ``echodrive run`` as a process.
 
 :class:`PtyDevice` is the smallest honest device: sensor frames out, motor
-commands in, over a pty. :func:`assert_refused` checks a bad-input exit.
+commands in, over a pty. :func:`runtime_process` starts the runtime and
+never leaves it running; :class:`NotifySocket` stands in for systemd's
+notify socket; :func:`assert_refused` checks a bad-input exit.
 """
 
 from __future__ import annotations
@@ -9,17 +11,39 @@ from __future__ import annotations
 import contextlib
 import os
 import select
+import socket
 import subprocess
+import threading
 import time
 import tty
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
 
 from runtime_fakes import frame
 
 from echodrive.firmware_bridge.codec.serial_codec import encode
 from echodrive.firmware_bridge.codec.serial_decoder import FrameDecoder
 from echodrive.firmware_bridge.messages import MotorCommand
+from echodrive.testing.cli import cli_env
 
 PROC_TIMEOUT_S = 90.0  # [s] generous: two shared CPU cores
+
+
+@contextlib.contextmanager
+def runtime_process(
+    cmd: Sequence[str | Path], log_path: Path, env: Mapping[str, str] | None = None
+) -> Iterator[subprocess.Popen]:
+    """``cmd`` (an ``echodrive run``) as a child, stderr to ``log_path``; killed if still running."""
+    with open(log_path, "wb") as log_file:
+        proc = subprocess.Popen(
+            [str(c) for c in cmd], stdout=subprocess.DEVNULL, stderr=log_file, env=env or cli_env()
+        )
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
 def assert_refused(out: subprocess.CompletedProcess, *needles: str) -> str:
@@ -76,3 +100,49 @@ class PtyDevice:
         for fd in (self.master, self._slave):
             with contextlib.suppress(OSError):
                 os.close(fd)
+
+    def __enter__(self) -> PtyDevice:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class NotifySocket:
+    """A stand-in for systemd's notify socket: collects (time, {key: value}) datagrams."""
+
+    def __init__(self) -> None:
+        self.name = f"@echodrive-test-notify-{os.getpid()}-{id(self)}"
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self._sock.bind("\0" + self.name[1:])
+        self._sock.settimeout(0.05)
+        self.messages: list[tuple[float, dict[str, str]]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._collect, daemon=True)
+        self._thread.start()
+
+    def _collect(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self._sock.recv(4096)
+            except TimeoutError:
+                continue
+            fields = dict(line.split("=", 1) for line in data.decode().splitlines())
+            self.messages.append((time.monotonic(), fields))
+
+    def times(self, key: str, since: float = 0.0) -> list[float]:
+        return [t for t, m in self.messages if key in m and t >= since]
+
+    def wait_for(self, key: str, timeout_s: float = PROC_TIMEOUT_S) -> dict[str, str]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for _, m in self.messages:
+                if key in m:
+                    return m
+            time.sleep(0.02)
+        raise AssertionError(f"no {key} in {self.messages}")
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._sock.close()

@@ -2,7 +2,8 @@
 
 Each test runs the real CLI: a serial port that appears a second after the
 start, a SocketCAN interface that never does, a model the service's sandbox
-hides, a file that is no model, a port the device cgroup refuses, and the
+hides, a file that is no model, a port the device cgroup refuses, a port
+where another device talks, a telemetry file logrotate moved away, and the
 summary's header line.
 """
 
@@ -12,15 +13,18 @@ import contextlib
 import errno
 import json
 import os
-import subprocess
+import random
+import re
+import signal
 import sys
+import threading
 import time
 
-from run_process import PROC_TIMEOUT_S, PtyDevice, assert_refused
+from run_process import PROC_TIMEOUT_S, PtyDevice, assert_refused, runtime_process
 
-from echodrive.deploy.telemetry import TelemetryWriter
+from echodrive.deploy.telemetry import TelemetryWriter, read_telemetry
 from echodrive.layout import Action
-from echodrive.testing.cli import cli_env, run_cli
+from echodrive.testing.cli import run_cli
 
 
 def test_a_serial_port_that_appears_later_is_waited_for_and_driven(synthetic_table, tmp_path):
@@ -30,22 +34,15 @@ def test_a_serial_port_that_appears_later_is_waited_for_and_driven(synthetic_tab
            str(synthetic_table), "--link", f"serial:{late}", "--max-steps", "5",
            "--summary", str(summ), "--duration", "60"]  # fmt: skip
     log_path = tmp_path / "run.log"
-    device = None
-    with open(log_path, "wb") as log_file:
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, env=cli_env())
-    try:
-        time.sleep(1.0)  # the microcontroller powers up late
-        assert proc.poll() is None, log_path.read_text()
-        device = PtyDevice()
+    with PtyDevice() as device, runtime_process(cmd, log_path) as proc:
+        deadline = time.monotonic() + PROC_TIMEOUT_S
+        while "link not there yet" not in log_path.read_text():  # the board powers up late
+            assert proc.poll() is None and time.monotonic() < deadline, log_path.read_text()
+            time.sleep(0.05)
+        time.sleep(0.5)  # a few attempts in vain
         os.symlink(device.path, late)
         device.drive(5, timeout_s=PROC_TIMEOUT_S)
         code = proc.wait(timeout=PROC_TIMEOUT_S)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        if device is not None:
-            device.close()
     log = log_path.read_text()
     assert code == 0, log
     assert "link not there yet" in log and "does not exist" in log
@@ -153,3 +150,58 @@ def test_summary_names_the_car_and_its_config_once(tmp_path, capsys):
     assert "car car" not in out
     with contextlib.suppress(FileNotFoundError):
         path.unlink()
+
+
+def test_bytes_that_are_no_frame_are_reported_as_a_wrong_port_or_baud(synthetic_table, tmp_path):
+    """Another device on the port: bytes arrive, none decodes; the status line says so."""
+    device = PtyDevice()
+    car = tmp_path / "car.toml"
+    car.write_text("[runtime]\nstatus_period_s = 0.5\n")
+    stop = threading.Event()
+
+    def chatter() -> None:  # an NMEA-like talker, with the odd zero byte a COBS decoder splits at
+        rng = random.Random(5)
+        while not stop.wait(0.01):
+            with contextlib.suppress(OSError):
+                os.write(device.master, bytes(rng.choice(b"$GPGGA,0123.\0\r\n") for _ in range(64)))
+            device.read(0)  # keep the pty's other direction drained
+
+    talker = threading.Thread(target=chatter, daemon=True)
+    talker.start()
+    try:
+        out = run_cli("run", "--model", synthetic_table, "--config", car, "--link",
+                      f"serial:{device.path}?baud=9600", "--duration", "2.5",
+                      timeout=PROC_TIMEOUT_S)  # fmt: skip
+    finally:
+        stop.set()
+        talker.join()
+        device.close()
+    assert out.returncode == 0, out.stderr
+    noise = [line for line in out.stderr.splitlines() if "no valid frame in" in line]
+    assert noise, out.stderr
+    assert "WARNING" in noise[0] and "9600 baud" in noise[0]
+    assert re.search(r"[1-9]\d* bytes discarded", noise[0]), noise[0]
+    assert "no valid sensor frame yet" not in out.stderr
+
+
+def test_sigusr1_after_logrotate_moved_the_file_writes_on_in_a_new_one(synthetic_table, tmp_path):
+    tel, summ = tmp_path / "telemetry.jsonl", tmp_path / "s.json"
+    with PtyDevice() as device:
+        cmd = [sys.executable, "-m", "echodrive", "run", "--model", synthetic_table,
+               "--link", f"serial:{device.path}", "--telemetry", tel, "--summary", summ]  # fmt: skip
+        with runtime_process(cmd, tmp_path / "run.log") as proc:
+            device.drive(10)
+            tel.rename(tmp_path / "telemetry.jsonl.1")  # what logrotate does without copytruncate
+            proc.send_signal(signal.SIGUSR1)  # ... and its postrotate: systemctl kill -s USR1
+            device.drive(10)
+            proc.send_signal(signal.SIGTERM)
+            code = proc.wait(timeout=PROC_TIMEOUT_S)
+    log = (tmp_path / "run.log").read_text()
+    assert code == 0, log
+    assert "was moved away; writing on in a new file there" in log
+    (old,) = read_telemetry(tmp_path / "telemetry.jsonl.1").runs
+    (new,) = read_telemetry(tel).runs
+    assert old.header["model"] == new.header["model"] and new.header["part"] == 2
+    assert new.events[-1]["kind"] == "end"
+    assert len(old.t_s) >= 9 and len(new.t_s) >= 1  # the 10th record may follow the move
+    assert len(old.t_s) + len(new.t_s) == json.loads(summ.read_text())["cycles"]
