@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 from echodrive.deploy.discretize import validate_edges
+from echodrive.deploy.recovery import RecoveryConfig
 from echodrive.deploy.shield import DEFAULT_SHIELD_MARGIN_M, check_margin_m
 from echodrive.errors import ConfigError
 from echodrive.layout import RANGE_MAX_M
@@ -119,7 +120,10 @@ class TabularHyperparameters:
     safety_stop_m: float = SAFETY_STOP_OFF  # [m]
     #: Train with the recovery manoeuvres above the behaviour policy, as the car drives
     #: (``deploy/recovery.py``): a trapped car turns away instead of ending its episode stuck.
-    recovery: bool = False
+    recovery: bool = True
+    #: The recovery's ``idle_s`` [s] in training and in the exported model (its other
+    #: settings are the car's defaults, ``deploy/recovery.py``).
+    recovery_idle_s: float = 6.0  # [s]
 
     def validate(self) -> None:
         _check_shield(self.shield_margin_m, self.safety_stop_m, self.shield_blind_gaps,
@@ -128,6 +132,7 @@ class TabularHyperparameters:
         _check_unit("discount", self.discount)
         _check_positive("num_envs", self.num_envs)
         _check_n_step(self.n_step)
+        _check_recovery(self.recovery, self.recovery_idle_s)
         self.epsilon.validate()
         self.reward.validate()
         validate_edges(self.bin_edges_m)
@@ -194,9 +199,10 @@ class MlpHyperparameters:
     #: The safety shield's margin (``deploy/shield.py``); None turns the geometric shield off.
     shield_margin_m: float | None = DEFAULT_SHIELD_MARGIN_M  # [m]
     #: Also block walkers hidden in the gaps between the cones (about 0.76 m kept
-    #: clear ahead instead of 0.43 m): no walker is ever touched, but a policy
-    #: trained without it stalls wherever the roads are narrow.
-    shield_blind_gaps: bool = False
+    #: clear ahead instead of 0.43 m): no walker is ever touched. Where it leaves the
+    #: car no move, the recovery manoeuvres turn it away (docs/training.md has the
+    #: figures with and without).
+    shield_blind_gaps: bool = True
     #: The shield's margin for LEFT and RIGHT; None: ``shield_margin_m``. A smaller one
     #: lets a car the margin has stopped close to something turn away from it.
     shield_turn_margin_m: float | None = None  # [m]
@@ -205,7 +211,10 @@ class MlpHyperparameters:
     safety_stop_m: float = SAFETY_STOP_OFF  # [m]
     #: Train with the recovery manoeuvres above the behaviour policy, as the car drives
     #: (``deploy/recovery.py``): a trapped car turns away instead of ending its episode stuck.
-    recovery: bool = False
+    recovery: bool = True
+    #: The recovery's ``idle_s`` [s] in training and in the exported model (its other
+    #: settings are the car's defaults, ``deploy/recovery.py``).
+    recovery_idle_s: float = 20.0  # [s]
 
     def validate(self) -> None:
         _check_shield(self.shield_margin_m, self.safety_stop_m, self.shield_blind_gaps,
@@ -221,6 +230,7 @@ class MlpHyperparameters:
         for name in ("target_update_every", "torch_threads"):
             _check_positive(name, getattr(self, name))
         _check_n_step(self.n_step)
+        _check_recovery(self.recovery, self.recovery_idle_s)
         if self.learning_starts < 0:
             raise ConfigError(f"learning_starts must be >= 0, got {self.learning_starts}")
         _check_unit("crash_fraction", self.crash_fraction)
@@ -239,8 +249,8 @@ class MlpHyperparameters:
 
 
 #: Preset name -> hyperparameters. The tabular learners use Algorithm 1's learning
-#: rate and discount under both presets; ``paper`` drops the reward shaping, the safety shield
-#: and the n-step returns, and keeps the bin edges it has always had.
+#: rate and discount under both presets; ``paper`` drops the reward shaping, the safety shield,
+#: the n-step returns and the recovery manoeuvres, and keeps the bin edges it has always had.
 TABULAR_PRESETS: dict[str, TabularHyperparameters] = {
     "default": TabularHyperparameters(),
     "paper": TabularHyperparameters(
@@ -249,13 +259,19 @@ TABULAR_PRESETS: dict[str, TabularHyperparameters] = {
         shield_margin_m=None,
         n_step=1,
         bin_edges_m=PAPER_BIN_EDGES_M,
+        recovery=False,
     ),
 }
 MLP_PRESETS: dict[str, MlpHyperparameters] = {
     "default": MlpHyperparameters(),
     # Table 2, literally, and the paper's reward
     "paper": MlpHyperparameters(
-        learning_rate=0.9, discount=0.1, reward=PAPER_REWARD, shield_margin_m=None
+        learning_rate=0.9,
+        discount=0.1,
+        reward=PAPER_REWARD,
+        shield_margin_m=None,
+        shield_blind_gaps=False,
+        recovery=False,
     ),
 }
 
@@ -286,6 +302,14 @@ def _check_shield(
 def _check_unit(name: str, value: float) -> None:
     if not 0.0 <= value <= 1.0:
         raise ConfigError(f"{name} must be in [0, 1], got {value}")
+
+
+def _check_recovery(on: bool, idle_s: float) -> None:
+    if not isinstance(on, bool):
+        raise ConfigError(f"recovery must be true or false, got {on!r}")
+    ok = isinstance(idle_s, (int, float)) and not isinstance(idle_s, bool)
+    if not ok or not math.isfinite(idle_s) or not 0.0 < idle_s <= 600.0:
+        raise ConfigError(f"recovery_idle_s must be seconds in (0, 600], got {idle_s!r}")
 
 
 def _check_n_step(value: int) -> None:
@@ -330,6 +354,9 @@ def hyperparameters_from_json(cls: type[H], data: Any, source: str, algo: str) -
         kwargs.setdefault("shield_blind_gaps", False)
         kwargs.setdefault("shield_turn_margin_m", None)
         kwargs.setdefault("n_step", 1)  # ... and one written before n-step returns, on one step
+        # ... and one written before the recovery manoeuvres, without them.
+        kwargs.setdefault("recovery", False)
+        kwargs.setdefault("recovery_idle_s", RecoveryConfig.idle_s)
         if "bin_edges_m" in kwargs:
             kwargs["bin_edges_m"] = tuple(float(e) for e in kwargs["bin_edges_m"])
         hp = cls(**kwargs)

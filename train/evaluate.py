@@ -123,13 +123,13 @@ def parse_seeds(text: str) -> list[int]:
 def policy_from_run(run_dir: str | Path) -> GreedyPolicy:
     """The greedy policy of a training run folder (its latest checkpoint)."""
     from echodrive.train.checkpoint import load_run
-    from echodrive.train.learners.base import recovery_for
+    from echodrive.train.learners.base import run_recovery
 
     art = load_run(run_dir)
     act = art.learner.learner_class().greedy_policy(art.model)
     return GreedyPolicy(
         art.algo, str(run_dir), art.scenario, art.scenario_hash, act,
-        art.shield, recovery_for(art.scenario),
+        art.shield, run_recovery(art.config),
     )  # fmt: skip
 
 

@@ -40,7 +40,7 @@ from echodrive.errors import ConfigError, ModelFormatError
 from echodrive.train import cheader, model_writers
 from echodrive.train.checkpoint import RunArtifacts, load_run, read_config
 from echodrive.train.learners import TABULAR_ALGOS, learner_spec
-from echodrive.train.learners.base import recovery_for
+from echodrive.train.learners.base import run_recovery
 from echodrive.train.parity import (
     PARITY_STATES,
     ParityStates,
@@ -94,7 +94,7 @@ def run_metadata(art: RunArtifacts) -> dict[str, Any]:
         scenario=art.scenario,
         scenario_hash=art.scenario_hash,
         shield=art.shield,
-        recovery=recovery_for(art.scenario),
+        recovery=run_recovery(art.config),
     )
 
 

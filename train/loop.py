@@ -347,7 +347,9 @@ def train_run(
     try:
         learner.schedule(run.readings.episodes, budget)
         shield = shield_for(hp, config["scenario"])
-        recovery = Recovery(recovery_for(config["scenario"]), hp.num_envs) if hp.recovery else None
+        recovery = (
+            Recovery(recovery_for(config["scenario"], hp), hp.num_envs) if hp.recovery else None
+        )
         stepper = _Stepper(
             env, learner, hp, shield, rng, run, train_reset_seed(seed, run.readings.episodes),
             recovery,

@@ -156,3 +156,35 @@ def _route_heading(g, route: int, s: float) -> float:
     ahead = _route_xy(g, route, s + 0.5)
     here = _route_xy(g, route, s)
     return math.atan2(ahead[1] - here[1], ahead[0] - here[0])
+
+
+def test_no_standoff_with_a_vehicle_outlasts_a_minute():
+    """Long runs of a driving car (the rule baseline behind the shield, with the recovery):
+    no vehicle stands waiting for the car, while the car stands too, for more than 60 s.
+    The traffic passes or backs off from a car that stands (sim/idm.py), and a car that
+    stands with moves allowed turns away after idle_s."""
+    from echodrive.sim import UrbanVectorEnv
+    from echodrive.sim.baselines import make_policy
+    from echodrive.sim.idm import LEAD_EGO, STOPPED_MPS
+    from echodrive.train.evaluate import _held_to
+
+    n, steps = 32, 6000  # 32 cars x 10 simulated minutes
+    env = UrbanVectorEnv(n, "urban", max_steps=steps + 1, autoreset_mode="same_step",
+                         manoeuvres=True)  # fmt: skip
+    obs, _ = env.reset(seed=21)
+    driver = RecoveringPolicy(_held_to(make_policy("rule"), SHIELD), SHIELD, recovery_for("urban"))
+    w, dt = env.world, env.scenario.control_period_s
+    rows = np.arange(n)[:, None]
+    standoff = np.zeros((n, env.scenario.num_red))
+    worst = 0.0
+    for _ in range(steps):
+        obs, _r, term, trunc, _info = env.step(driver(obs))
+        driver.reset(np.flatnonzero(term | trunc))
+        root = w.vehicle_lead.copy()
+        for _hop in range(root.shape[1]):  # the end of each vehicle's chain of waits
+            root = np.where(root >= 0, w.vehicle_lead[rows, np.maximum(root, 0)], root)
+        car_stands = w.ego_still[:, None] > 0.0
+        held = (root == LEAD_EGO) & (w.vehicle_v < STOPPED_MPS) & car_stands
+        standoff = np.where(held, standoff + dt, 0.0)
+        worst = max(worst, float(standoff.max()))
+    assert worst <= 60.0, f"a standoff of {worst:.0f} s"

@@ -89,13 +89,14 @@ def test_configs_from_before_the_shield_read_back_as_they_trained():
 def test_shield_defaults_on_is_off_in_the_paper_preset_and_is_validated():
     for algo in ALGOS:
         spec = learner_spec(algo)
-        hp = spec.default_hyperparameters("default")
+        hp = dataclasses.replace(spec.default_hyperparameters("default"), shield_blind_gaps=False)
         table = shield_for(hp, "urban")
         step = 10 / 3.6 * 0.1  # [m] one FORWARD step in urban
         assert table[Action.FORWARD, 3] == pytest.approx(step + DEFAULT_SHIELD_MARGIN_M, abs=0.01)
         assert not table[Action.STOP].any()
         strict = shield_for(dataclasses.replace(hp, shield_blind_gaps=True), "urban")
         assert (strict >= table).all() and (strict > table).any()
+        assert strict[Action.FORWARD, 3] == pytest.approx(0.76, abs=0.01)
         assert not shield_for(spec.default_hyperparameters("paper"), "urban").any()
         for field, bad, match in (
             ("shield_margin_m", -0.01, "shield_margin_m"),
@@ -104,6 +105,8 @@ def test_shield_defaults_on_is_off_in_the_paper_preset_and_is_validated():
             ("safety_stop_m", 0.25, "two safety rules"),
             ("shield_blind_gaps", "yes", "shield_blind_gaps"),
             ("shield_turn_margin_m", -0.01, "shield_turn_margin_m"),
+            ("recovery", 1, "recovery must be"),
+            ("recovery_idle_s", 0.0, "recovery_idle_s"),
         ):
             with pytest.raises(ConfigError, match=match):
                 dataclasses.replace(hp, **{field: bad}).validate()
@@ -113,7 +116,9 @@ def test_shield_defaults_on_is_off_in_the_paper_preset_and_is_validated():
 
 def test_a_smaller_turn_margin_lowers_only_the_turns_rows():
     for algo in ALGOS:
-        hp = learner_spec(algo).default_hyperparameters("default")
+        hp = dataclasses.replace(
+            learner_spec(algo).default_hyperparameters("default"), shield_blind_gaps=False
+        )
         table = shield_for(hp, "urban")
         tight = shield_for(dataclasses.replace(hp, shield_turn_margin_m=0.05), "urban")
         same = shield_for(dataclasses.replace(hp, shield_turn_margin_m=hp.shield_margin_m), "urban")

@@ -144,8 +144,9 @@ def default_shield(scenario: str) -> np.ndarray:
     return shield_distances(car_motion(scenario), DEFAULT_SHIELD_MARGIN_M)
 
 
-def recovery_for(scenario: str) -> RecoveryConfig:
-    """The recovery's default settings for ``scenario``'s car (``deploy/recovery.py``).
+def recovery_for(scenario: str, hp: Any = None) -> RecoveryConfig:
+    """The recovery's settings for ``scenario``'s car (``deploy/recovery.py``): the
+    defaults, with hyperparameters ``hp``'s ``recovery_idle_s`` if given.
 
     The car's disc, control period and cones are the scenario's; the spin's
     turn rate and the reverse's speed are its drive model's (``echodrive.drive``).
@@ -158,13 +159,23 @@ def recovery_for(scenario: str) -> RecoveryConfig:
     drive = DriveModel.for_car(cfg.ego_speed_mps, cfg.turn_rate_radps)
     _, spin = drive.twist(*DEFAULT_MOTION_DUTY_PERMILLE[Motion.SPIN_LEFT])
     back, _ = drive.twist(*DEFAULT_MOTION_DUTY_PERMILLE[Motion.REVERSE])
-    return RecoveryConfig(
+    config = RecoveryConfig(
         radius_m=cfg.ego_radius_m,
         period_s=cfg.control_period_s,
         spin_rate_radps=abs(spin),
         reverse_speed_mps=abs(back),
         beam_width_deg=cfg.beam_width_deg,
     )
+    return config if hp is None else config.overridden(idle_s=hp.recovery_idle_s)
+
+
+def run_recovery(config: dict[str, Any]) -> RecoveryConfig:
+    """The recovery's settings of a run (from its ``config.json``), as it trained with them
+    or would have: what its exported model carries."""
+    hp = learner_spec(config["algo"]).hyperparameters_from_json(
+        config["hyperparameters"], "config.json"
+    )
+    return recovery_for(config["scenario"], hp)
 
 
 def run_shield(config: dict[str, Any]) -> np.ndarray:
