@@ -117,7 +117,10 @@ def run(args: argparse.Namespace) -> int:
         "max_frame_bytes": protocol.MAX_FRAME_BYTES,
         "sensor_frame_bytes": protocol.SENSOR_FRAME_BYTES,
         "frame_bytes": {t.name: protocol.frame_bytes(t) for t in MsgType},
-        "wire_ms_at_115200": round(1e3 * wire_time_s(protocol.SENSOR_FRAME_BYTES, DEFAULT_BAUD), 4),
+        "baud": DEFAULT_BAUD,
+        "sensor_frame_wire_ms": round(
+            1e3 * wire_time_s(protocol.SENSOR_FRAME_BYTES, DEFAULT_BAUD), 4
+        ),
     }
     result.update({k: round(v) for k, v in measure_codec(args.frames, args.seed).items()})
     fuzz_started = time.perf_counter()

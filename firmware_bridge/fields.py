@@ -21,12 +21,15 @@ from echodrive.firmware_bridge.messages import (
     MIN_RANGE_MM,
     NO_ECHO_MM,
     FaultFlags,
+    ResetCause,
     SensorStatus,
     WatchdogState,
 )
-from echodrive.layout import NO_ECHO_M, NUM_SENSORS, Action
+from echodrive.layout import NO_ECHO_M, NUM_SENSORS, Motion
 
 __all__ = [
+    "HELD_BIT",
+    "MAX_HELD_SWEEPS_LIMIT",
     "MM_TO_M",
     "NO_ECHO_BIT",
     "PERMILLE_MAX",
@@ -38,6 +41,7 @@ __all__ = [
     "SequenceTracker",
     "is_wire_int",
     "metres_to_mm",
+    "motion_problem",
     "motor_problem",
     "sensor_problem",
     "seq_gap",
@@ -53,11 +57,15 @@ SEQ_MODULO = 256  # 8-bit sequence numbers in every header
 _RANGE_OK = frozenset(range(MIN_RANGE_MM, MAX_RANGE_MM + 1)) | {NO_ECHO_MM}
 STATUS_MASK = sum(int(flag) for flag in SensorStatus)  # every defined status bit
 NO_ECHO_BIT = int(SensorStatus.NO_ECHO)  # plain int: IntFlag arithmetic is slow
+HELD_BIT = int(SensorStatus.HELD)
 _STATUS_OK = frozenset(range(STATUS_MASK + 1))
 _HAS_NO_ECHO_BIT = frozenset(v for v in range(256) if v & NO_ECHO_BIT)
 _FAULT_MASK = sum(int(flag) for flag in FaultFlags)  # every defined fault bit
-_ACTIONS = frozenset(int(a) for a in Action)
+_MOTIONS = frozenset(int(m) for m in Motion)
 _WATCHDOG_STATES = frozenset(int(s) for s in WatchdogState)
+_RESET_MASK = sum(int(flag) for flag in ResetCause)
+#: Largest DEVICE_STATUS ``max_held_sweeps``: a 4-bit field on CAN.
+MAX_HELD_SWEEPS_LIMIT = 15  # [sweeps]
 
 #: Every valid reading [mm] -> metres, as the simulator computes them
 #: (``mm / 1000.0``, stored as float32 by the caller); NO_ECHO_MM -> NO_ECHO_M.
@@ -103,18 +111,33 @@ def sensor_problem(ranges_mm: Sequence[int], status: Sequence[int]) -> str | Non
     return None
 
 
+def motion_problem(action: int) -> str | None:
+    """What is wrong with a MOTOR_COMMAND's action code, or None: it must be a Motion.
+
+    A receiver drops such a frame under its own counter (``unknown_motions``):
+    a host speaking codes this device does not know.
+    """
+    if action not in _MOTIONS:
+        return f"action={action} is not a Motion (0..{len(_MOTIONS) - 1})"
+    return None
+
+
 def motor_problem(action: int, left_permille: int, right_permille: int) -> str | None:
-    """Like :func:`sensor_problem`, for MOTOR_COMMAND: a known Action, duties in +-1000."""
-    if action not in _ACTIONS:
-        return f"action={action} is not an Action (0..{len(_ACTIONS) - 1})"
+    """Like :func:`sensor_problem`, for MOTOR_COMMAND: a known Motion, duties in +-1000."""
+    problem = motion_problem(action)
+    if problem is not None:
+        return problem
     for name, v in (("left_permille", left_permille), ("right_permille", right_permille)):
         if not -PERMILLE_MAX <= v <= PERMILLE_MAX:
             return f"{name}={v} is outside -{PERMILLE_MAX}..{PERMILLE_MAX} permille"
     return None
 
 
-def status_problem(fault_flags: int, watchdog: int) -> str | None:
-    """Like :func:`sensor_problem`, for DEVICE_STATUS: known fault bits and watchdog state."""
+def status_problem(
+    fault_flags: int, watchdog: int, reset_cause: int = 0, max_held_sweeps: int = 0
+) -> str | None:
+    """Like :func:`sensor_problem`, for DEVICE_STATUS: known fault and reset bits, a
+    WatchdogState, and a held-sweep limit of at most MAX_HELD_SWEEPS_LIMIT."""
     if fault_flags & ~_FAULT_MASK:
         return (
             f"fault_flags=0x{fault_flags:04X} has bits outside FaultFlags "
@@ -122,6 +145,13 @@ def status_problem(fault_flags: int, watchdog: int) -> str | None:
         )
     if watchdog not in _WATCHDOG_STATES:
         return f"watchdog={watchdog} is not a WatchdogState"
+    if reset_cause & ~_RESET_MASK:
+        return (
+            f"reset_cause=0x{reset_cause:02X} has bits outside ResetCause "
+            f"(mask 0x{_RESET_MASK:02X})"
+        )
+    if not 0 <= max_held_sweeps <= MAX_HELD_SWEEPS_LIMIT:
+        return f"max_held_sweeps={max_held_sweeps} is outside 0..{MAX_HELD_SWEEPS_LIMIT}"
     return None
 
 

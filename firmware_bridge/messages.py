@@ -13,7 +13,9 @@ from dataclasses import dataclass
 
 from echodrive.layout import NUM_SENSORS
 
-PROTOCOL_VERSION = 1
+#: The version byte of every serial frame; docs/protocol.md, "Protocol
+#: versions", says what a peer of another version sees.
+PROTOCOL_VERSION = 2
 #: uint16 range value meaning "the ping got no echo within the timeout".
 NO_ECHO_MM = 0xFFFF
 MAX_RANGE_MM = 4000  # [mm] largest valid reading (HC-SR04 rated range)
@@ -37,6 +39,7 @@ class SensorStatus(enum.IntFlag):
     STUCK = 0x02  # firmware saw the same raw echo too many times in a row
     TIMEOUT = 0x04  # echo line never went low: sensor unplugged or broken
     STALE = 0x08  # reading older than one sweep
+    HELD = 0x10  # this sweep's ping missed: the sensor's last good reading, repeated
 
 
 class FaultFlags(enum.IntFlag):
@@ -55,6 +58,20 @@ class WatchdogState(enum.IntEnum):
     ARMED = 0  # commands arriving in time; motors follow them
     TRIPPED = 1  # no valid command within the timeout; motors stopped
     DISABLED = 2
+    DISARMED = 3  # since its last reset the device has had no STOP: it ignores motion
+
+
+class ResetCause(enum.IntFlag):
+    """Why the device last restarted (DEVICE_STATUS ``reset_cause``; the ATmega328P's MCUSR bits).
+
+    No bit set means the cause is unknown (a bootloader cleared the register).
+    """
+
+    UNKNOWN = 0
+    POWER_ON = 0x01
+    EXTERNAL = 0x02  # the reset pin: a button, or a USB bridge's DTR when a port opens
+    BROWN_OUT = 0x04  # the supply fell below the brown-out level
+    WATCHDOG = 0x08  # the hardware watchdog: the main loop stalled
 
 
 @dataclass(frozen=True)
@@ -82,7 +99,7 @@ class SensorFrame:
 class MotorCommand:
     """What the motors should do, answering the sensor frame ``answers_seq``."""
 
-    action: int  # echodrive.layout.Action value
+    action: int  # echodrive.layout.Motion value (the policy's Action is one)
     left_permille: int  # int16, -1000..1000
     right_permille: int  # int16, -1000..1000
     answers_seq: int  # uint8
@@ -99,7 +116,7 @@ class Heartbeat:
 
 @dataclass(frozen=True)
 class DeviceStatus:
-    """Device health: firmware version, faults, watchdog and bad-frame counters."""
+    """Device health: firmware version, faults, watchdog, reset cause and bad-frame counters."""
 
     firmware_version: int  # uint16, major << 8 | minor
     fault_flags: int  # FaultFlags, uint16
@@ -107,6 +124,9 @@ class DeviceStatus:
     crc_errors: int  # uint16, saturating
     framing_errors: int  # uint16, saturating
     commands_received: int  # uint32
+    reset_cause: int = 0  # ResetCause bits of the last restart, uint8
+    max_held_sweeps: int = 0  # [sweeps] longest run of HELD readings per sensor, 0..15
+    unknown_motions: int = 0  # MOTOR_COMMANDs dropped for an unknown action code, uint8 saturating
     seq: int = 0
 
 

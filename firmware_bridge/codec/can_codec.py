@@ -32,7 +32,13 @@ import can
 from echodrive.errors import ConfigError, ProtocolError
 from echodrive.firmware_bridge.codec.counters import DecoderCounters
 from echodrive.firmware_bridge.codec.crc import crc8_j1850
-from echodrive.firmware_bridge.fields import SequenceTracker, is_wire_int, sensor_problem, wire_int
+from echodrive.firmware_bridge.fields import (
+    SequenceTracker,
+    is_wire_int,
+    motion_problem,
+    sensor_problem,
+    wire_int,
+)
 from echodrive.firmware_bridge.messages import (
     DeviceStatus,
     Heartbeat,
@@ -241,6 +247,7 @@ class CanDecoderStats:
     seq_gaps: int = 0  # missing message seq numbers, per message type
     malformed_frames: int = 0  # wrong DLC, remote or FD frames on our IDs
     out_of_range: int = 0  # CRC-valid frames (or whole sweeps) with a value out of range
+    unknown_motions: int = 0  # MotorCommand frames whose action code is not a Motion
     unknown_ids: int = 0  # frames not addressed to this node, extended IDs (ignored)
     error_frames: int = 0  # CAN error frames the interface reported (bus errors)
 
@@ -259,9 +266,14 @@ class CanDecoderStats:
             sequence_errors=self.sequence_errors,
             lost_frames=self.lost_frames,
             incomplete_messages=self.incomplete_messages,
-            other_errors=self.out_of_range,
+            other_errors=self.out_of_range + self.unknown_motions,
+            unknown_motions=self.unknown_motions,
             foreign_frames=self.unknown_ids,
-            frames_rejected=self.crc_errors + framing + self.sequence_errors + self.out_of_range,
+            frames_rejected=self.crc_errors
+            + framing
+            + self.sequence_errors
+            + self.out_of_range
+            + self.unknown_motions,
         )
 
 
@@ -315,6 +327,9 @@ class CanDecoder:
         values = part.decode(data, decode_choices=False, scaling=False)
         if not self._alive_ok(frame.arbitration_id, values["alive_counter"]):
             self._drop(spec, key, values["seq"])
+            return None
+        if spec.msg_type is MsgType.MOTOR_COMMAND and motion_problem(values["action"]):
+            self.stats.unknown_motions += 1  # a code the 4-bit field can carry, unknown here
             return None
         if any(not s.minimum <= values[s.name] <= s.maximum for s in part.signals):
             self.stats.out_of_range += 1

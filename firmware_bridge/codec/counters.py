@@ -26,6 +26,7 @@ class DecoderCounters:
     lost_frames: int = 0  # serial: = seq_gaps; CAN: CAN frames missing by alive counter
     incomplete_messages: int = 0  # CAN: multi-frame messages dropped for a bad/missing part
     other_errors: int = 0  # bad version/type/length/value, oversize, out-of-range fields
+    unknown_motions: int = 0  # MOTOR_COMMANDs whose action is no Motion (also in other_errors)
     bytes_discarded: int = 0  # serial: bytes of rejected frames and garbage
     foreign_frames: int = 0  # CAN: frames of other nodes' IDs (ignored, not errors)
     frames_rejected: int = 0  # received frames (serial or CAN) dropped for any defect

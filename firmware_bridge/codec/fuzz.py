@@ -27,6 +27,8 @@ from echodrive.firmware_bridge import messages as m
 from echodrive.firmware_bridge.codec.cobs import cobs_decode
 from echodrive.firmware_bridge.codec.serial_codec import encode, frame_from_body
 from echodrive.firmware_bridge.codec.serial_decoder import FrameDecoder
+from echodrive.firmware_bridge.fields import MAX_HELD_SWEEPS_LIMIT
+from echodrive.layout import Motion
 
 __all__ = ["GUARANTEED", "POOL_SIZE", "Mutation", "mutate", "random_message", "run_fuzz"]
 
@@ -39,6 +41,7 @@ _STATS_KEYS = (
     "bad_versions",
     "unknown_types",
     "bad_lengths",
+    "unknown_motions",
     "bad_values",
     "oversize_frames",
     "bytes_discarded",
@@ -74,12 +77,13 @@ def random_message(rng: random.Random) -> Any:
             for ne in no_echo
         )
         status = tuple(
-            (m.SensorStatus.NO_ECHO if ne else 0) | rng.choice((0, 0, 0, 2, 4, 8)) for ne in no_echo
+            (m.SensorStatus.NO_ECHO if ne else 0) | rng.choice((0, 0, 0, 2, 4, 8, 16))
+            for ne in no_echo
         )
         return m.SensorFrame(ranges, tuple(int(s) for s in status), rng.getrandbits(32), seq)
     if kind == 1:
         return m.MotorCommand(
-            rng.randrange(4),
+            rng.randrange(len(Motion)),
             rng.randint(-1000, 1000),
             rng.randint(-1000, 1000),
             rng.randrange(256),
@@ -90,11 +94,14 @@ def random_message(rng: random.Random) -> Any:
     return m.DeviceStatus(
         rng.getrandbits(16),
         rng.getrandbits(4),
-        rng.randrange(3),
+        rng.randrange(len(m.WatchdogState)),
         rng.getrandbits(16),
         rng.getrandbits(16),
         rng.getrandbits(32),
-        seq,
+        reset_cause=rng.getrandbits(4),
+        max_held_sweeps=rng.randrange(MAX_HELD_SWEEPS_LIMIT + 1),
+        unknown_motions=rng.getrandbits(8),
+        seq=seq,
     )
 
 
@@ -144,7 +151,7 @@ def _recrc(rng: random.Random, frame: bytes) -> bytes:
     body = bytearray(cobs_decode(frame[:-1])[:-2])  # type: ignore[index]
     how = rng.randrange(4)
     if how == 0:
-        body[0] = rng.choice([v for v in range(256) if v != 1])
+        body[0] = rng.choice([v for v in range(256) if v != m.PROTOCOL_VERSION])
     elif how == 1:
         body[1] = rng.choice([v for v in range(256) if not 1 <= v <= 4])
     elif how == 2:
@@ -161,10 +168,10 @@ def _break_a_value(rng: random.Random, body: bytearray) -> None:
         if rng.random() < 0.5:
             struct.pack_into("<H", body, 7 + 2 * rng.randrange(7), rng.randint(4001, 0xFFFE))
         else:
-            body[21 + rng.randrange(7)] |= 0x10 << rng.randrange(4)
-    elif kind == 2:  # MOTOR_COMMAND: action >= 4 or |duty| > 1000
+            body[21 + rng.randrange(7)] |= 0x20 << rng.randrange(3)
+    elif kind == 2:  # MOTOR_COMMAND: an action that is no Motion, or |duty| > 1000
         if rng.random() < 0.5:
-            body[3] = rng.randint(4, 255)
+            body[3] = rng.randint(len(Motion), 255)
         else:
             struct.pack_into(
                 "<h",
@@ -172,11 +179,16 @@ def _break_a_value(rng: random.Random, body: bytearray) -> None:
                 5 + 2 * rng.randrange(2),
                 rng.choice((-1, 1)) * rng.randint(1001, 0x7FFF),
             )
-    elif kind == 4:  # DEVICE_STATUS: watchdog >= 3 or reserved fault bit
-        if rng.random() < 0.5:
-            body[-1] = rng.randint(3, 255)
-        else:
+    elif kind == 4:  # DEVICE_STATUS: no WatchdogState, reserved fault or reset bits, held > 15
+        which = rng.randrange(4)
+        if which == 0:
+            body[15] = rng.randint(len(m.WatchdogState), 255)
+        elif which == 1:
             struct.pack_into("<H", body, 5, rng.randint(0x10, 0xFFFF) & ~0xF | 0x10)
+        elif which == 2:
+            body[16] |= 0x10 << rng.randrange(4)
+        else:
+            body[17] = rng.randint(MAX_HELD_SWEEPS_LIMIT + 1, 255)
     else:  # HEARTBEAT has no invalid values: break its length instead
         del body[-1]
 
@@ -255,7 +267,14 @@ def _merge(results: list[dict[str, Any]]) -> dict[str, Any]:
             key: sum(r["classes"][how][key] for r in results) for key in results[0]["classes"][how]
         }
         passed_crc_rejected = sum(
-            total[k] for k in ("bad_versions", "unknown_types", "bad_lengths", "bad_values")
+            total[k]
+            for k in (
+                "bad_versions",
+                "unknown_types",
+                "bad_lengths",
+                "unknown_motions",
+                "bad_values",
+            )
         )
         corrupt_passed_crc = passed_crc_rejected + total["corrupt_accepted"]
         total["corrupt_passed_crc"] = corrupt_passed_crc

@@ -32,6 +32,7 @@ from echodrive.firmware_bridge.fields import (
     U16_MAX,
     U32_MAX,
     is_wire_int,
+    motion_problem,
     motor_problem,
     sensor_problem,
     status_problem,
@@ -87,6 +88,7 @@ class Reject(enum.IntEnum):
     LENGTH = 5  # payload length wrong for the message type
     VALUE = 6  # CRC good but a field is outside its documented range
     OVERSIZE = 7
+    MOTION = 8  # a MOTOR_COMMAND whose action code is not a Motion (checked before VALUE)
 
 
 @dataclass(frozen=True)
@@ -118,7 +120,7 @@ def _motor_problem(m: MotorCommand) -> str | None:
 
 
 def _status_problem(m: DeviceStatus) -> str | None:
-    return status_problem(m.fault_flags, m.watchdog)
+    return status_problem(m.fault_flags, m.watchdog, m.reset_cause, m.max_held_sweeps)
 
 
 _N = NUM_SENSORS
@@ -160,7 +162,7 @@ _LAYOUTS: dict[int, _Layout] = {
         _Layout(
             MsgType.DEVICE_STATUS,
             DeviceStatus,
-            struct.Struct("<HHHHIB"),
+            struct.Struct("<HHHHIBBBB"),
             (
                 ("firmware_version", 0, U16_MAX),
                 ("fault_flags", 0, U16_MAX),
@@ -168,6 +170,9 @@ _LAYOUTS: dict[int, _Layout] = {
                 ("crc_errors", 0, U16_MAX),
                 ("framing_errors", 0, U16_MAX),
                 ("commands_received", 0, U32_MAX),
+                ("reset_cause", 0, U8_MAX),
+                ("max_held_sweeps", 0, U8_MAX),
+                ("unknown_motions", 0, U8_MAX),
             ),
             lambda m: (
                 m.firmware_version,
@@ -176,13 +181,17 @@ _LAYOUTS: dict[int, _Layout] = {
                 m.framing_errors,
                 m.commands_received,
                 m.watchdog,
+                m.reset_cause,
+                m.max_held_sweeps,
+                m.unknown_motions,
             ),
-            lambda seq, a: DeviceStatus(a[0], a[1], a[5], a[2], a[3], a[4], seq),
+            lambda seq, a: DeviceStatus(a[0], a[1], a[5], a[2], a[3], a[4], *a[6:9], seq=seq),
             _status_problem,
         ),
     )
 }
 _BY_CLASS = {layout.cls: layout for layout in _LAYOUTS.values()}
+_MOTOR_COMMAND = int(MsgType.MOTOR_COMMAND)
 assert all(layout.payload.size <= MAX_PAYLOAD_BYTES for layout in _LAYOUTS.values())
 
 
@@ -275,6 +284,10 @@ def check_frame(encoded: bytes) -> Message | tuple[Reject, str]:
             f"bytes, expected {layout.payload.size}"
         )
     message = layout.from_args(frame[2], layout.payload.unpack_from(frame, HEADER_BYTES))
+    if layout.code == _MOTOR_COMMAND:
+        problem = motion_problem(message.action)
+        if problem is not None:
+            return Reject.MOTION, f"MOTOR_COMMAND: {problem}"
     problem = layout.problem(message)
     if problem is not None:
         return Reject.VALUE, f"{layout.msg_type.name}: {problem}"

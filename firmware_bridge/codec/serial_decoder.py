@@ -43,6 +43,7 @@ class DecoderStats:
     bad_versions: int = 0
     unknown_types: int = 0
     bad_lengths: int = 0
+    unknown_motions: int = 0  # MOTOR_COMMANDs whose action code is not a Motion
     bad_values: int = 0
     oversize_frames: int = 0
     seq_gaps: int = 0
@@ -59,6 +60,7 @@ class DecoderStats:
             + self.bad_versions
             + self.unknown_types
             + self.bad_lengths
+            + self.unknown_motions
             + self.bad_values
             + self.oversize_frames
         )
@@ -85,9 +87,11 @@ class DecoderStats:
                 self.bad_versions
                 + self.unknown_types
                 + self.bad_lengths
+                + self.unknown_motions
                 + self.bad_values
                 + self.oversize_frames
             ),
+            unknown_motions=self.unknown_motions,
             bytes_discarded=self.bytes_discarded,
             frames_rejected=self.frames_dropped,
         )
@@ -99,6 +103,7 @@ _REJECT_COUNTER = {
     Reject.VERSION: "bad_versions",
     Reject.UNKNOWN_TYPE: "unknown_types",
     Reject.LENGTH: "bad_lengths",
+    Reject.MOTION: "unknown_motions",
     Reject.VALUE: "bad_values",
     Reject.OVERSIZE: "oversize_frames",
 }

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import re
+from importlib import resources
 
 import can
 import numpy as np
@@ -36,6 +39,11 @@ from echodrive.firmware_bridge.messages import (
 )
 
 U32_MAX = 2**32 - 1
+VECTORS = json.loads(
+    resources.files("echodrive.firmware_bridge.codec").joinpath("test_vectors.json").read_text()
+)["can"]
+CLASSES = {"SENSOR_RANGES": SensorFrame, "MOTOR_COMMAND": MotorCommand}
+CLASSES |= {"HEARTBEAT": Heartbeat, "DEVICE_STATUS": DeviceStatus}
 
 
 def sweep(seq: int, base_mm: int = 1000) -> SensorFrame:
@@ -123,12 +131,13 @@ EXTREME_MESSAGES = [
     ),
     (MotorCommand(0, 500, 500, answers_seq=0, seq=0), Node.HOST),
     (MotorCommand(3, -1000, 1000, answers_seq=255, seq=255), Node.HOST),
+    (MotorCommand(7, -1000, 350, answers_seq=3, seq=4), Node.HOST),
     (MotorCommand(1, 0, 0, answers_seq=17, seq=18), Node.HOST),
     (Heartbeat(0, seq=0), Node.HOST),
     (Heartbeat(U32_MAX, seq=255), Node.HOST),
     (Heartbeat(U32_MAX, seq=255), Node.DEVICE),
-    (DeviceStatus(0x0102, 0x000F, 2, 0xFFFF, 0xFFFF, U32_MAX, seq=255), Node.DEVICE),
-    (DeviceStatus(0, 0, 0, 0, 0, 0, seq=0), Node.DEVICE),
+    (DeviceStatus(0x0102, 0x000F, 2, 0xFFFF, 0xFFFF, U32_MAX, 0x0F, 15, 255, seq=255), Node.DEVICE),
+    (DeviceStatus(0, 0, 3, 0, 0, 0, reset_cause=8, max_held_sweeps=2, seq=0), Node.DEVICE),
 ]
 
 
@@ -146,7 +155,7 @@ def test_every_message_round_trips_including_extremes(message, sender):
 
 @st.composite
 def sensor_frames(draw) -> SensorFrame:
-    status = draw(st.lists(st.integers(0, 15), min_size=7, max_size=7))
+    status = draw(st.lists(st.integers(0, 31), min_size=7, max_size=7))
     # NO_ECHO_MM exactly where the NO_ECHO bit is set: the rule of fields.py.
     ranges = [
         NO_ECHO_MM if s & SensorStatus.NO_ECHO else draw(st.integers(MIN_RANGE_MM, MAX_RANGE_MM))
@@ -171,7 +180,7 @@ def test_no_echo_is_decoded_as_its_raw_value():
 @pytest.mark.parametrize(
     ("message", "field"),
     [
-        (MotorCommand(4, 0, 0, 0), "MotorCommand.action"),
+        (MotorCommand(8, 0, 0, 0), "MotorCommand.action"),
         (MotorCommand(0, 1001, 0, 0), "MotorCommand.left_permille"),
         (MotorCommand(0, 0, -1001, 0), "MotorCommand.right_permille"),
         (MotorCommand(0, 0, 0, 256), "MotorCommand.answers_seq"),
@@ -180,10 +189,13 @@ def test_no_echo_is_decoded_as_its_raw_value():
         (Heartbeat(2**32), "Heartbeat.uptime_ms"),
         (Heartbeat(float("nan")), "Heartbeat.uptime_ms"),
         (DeviceStatus(1, 0x10, 0, 0, 0, 0), "DeviceStatus.fault_flags"),
-        (DeviceStatus(1, 0, 3, 0, 0, 0), "DeviceStatus.watchdog"),
+        (DeviceStatus(1, 0, 4, 0, 0, 0), "DeviceStatus.watchdog"),
+        (DeviceStatus(1, 0, 0, 0, 0, 0, reset_cause=16), "DeviceStatus.reset_cause"),
+        (DeviceStatus(1, 0, 0, 0, 0, 0, max_held_sweeps=16), "DeviceStatus.max_held_sweeps"),
+        (DeviceStatus(1, 0, 0, 0, 0, 0, unknown_motions=256), "DeviceStatus.unknown_motions"),
         (SensorFrame((19,) + (100,) * 6, (0,) * 7, 0), r"SensorFrame.ranges_mm[0]=19"),
         (SensorFrame((100,) * 6 + (4001,), (0,) * 7, 0), r"SensorFrame.ranges_mm[6]=4001"),
-        (SensorFrame((100,) * 7, (0,) * 6 + (16,), 0), r"SensorFrame.status[6]=16"),
+        (SensorFrame((100,) * 7, (0,) * 6 + (32,), 0), r"SensorFrame.status[6]=32"),
         (SensorFrame((100,) * 7, (1,) + (0,) * 6, 0), r"SensorFrame.status[0] says NO_ECHO"),
     ],
 )
@@ -343,19 +355,53 @@ def _raw_frame(name: str, signals: dict) -> can.Message:
 
 def test_out_of_range_values_with_a_valid_crc_are_dropped():
     decoder = CanDecoder(Node.DEVICE)
-    frame = _raw_frame(
-        "MotorCommand",
-        {
-            "alive_counter": 0,
-            "action": 9,
-            "seq": 0,
-            "answers_seq": 0,
-            "left_permille": 2000,
-            "right_permille": 0,
-        },
-    )
+    command = {"alive_counter": 0, "seq": 0, "answers_seq": 0, "right_permille": 0}
+    frame = _raw_frame("MotorCommand", {**command, "action": 0, "left_permille": 2000})
     assert decoder.feed(frame) is None
     assert decoder.stats.out_of_range == 1
+    # An unknown action code is the first value that fails, under its own counter.
+    both = _raw_frame(
+        "MotorCommand", {**command, "alive_counter": 1, "action": 9, "left_permille": 2000}
+    )
+    assert decoder.feed(both) is None
+    assert (decoder.stats.unknown_motions, decoder.stats.out_of_range) == (1, 1)
+    counters = decoder.stats.counters()
+    assert counters.unknown_motions == 1 and counters.other_errors == counters.frames_rejected == 2
+
+
+# -- the CAN vectors of test_vectors.json -----------------------------------------------
+
+
+def _vector_frames(vector: dict) -> list[can.Message]:
+    return [
+        can.Message(
+            arbitration_id=int(f["id"], 16), is_extended_id=False, data=bytes.fromhex(f["data_hex"])
+        )
+        for f in vector["frames"]
+    ]
+
+
+@pytest.mark.parametrize("vector", VECTORS["valid"], ids=lambda v: v["name"])
+def test_can_vector_encodes_to_its_frames_and_decodes_to_its_fields(vector):
+    sender = Node(vector["sender"])
+    message = CLASSES[vector["type"]](
+        **{k: tuple(v) if isinstance(v, list) else v for k, v in vector["fields"].items()}
+    )
+    encoded = [
+        {"id": f"0x{f.arbitration_id:03X}", "data_hex": bytes(f.data).hex()}
+        for f in CanEncoder(sender).encode(message)
+    ]
+    assert encoded == vector["frames"]
+    assert feed_all(CanDecoder(sender.peer), _vector_frames(vector)) == [message]
+
+
+@pytest.mark.parametrize("vector", VECTORS["invalid"], ids=lambda v: v["name"])
+def test_invalid_can_vector_is_dropped_and_counted_once_under_its_counter(vector):
+    decoder = CanDecoder(Node(vector["sender"]).peer)
+    assert feed_all(decoder, _vector_frames(vector)) == []
+    stats = dataclasses.asdict(decoder.stats)
+    assert stats[vector["counter"]] == 1
+    assert sum(stats[k] for k in ("crc_errors", "out_of_range", "unknown_motions")) == 1
 
 
 def test_a_sweep_with_an_impossible_range_is_dropped_whole():

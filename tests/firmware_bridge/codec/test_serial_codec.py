@@ -47,6 +47,7 @@ REJECT_COUNTER = {
     "version": "bad_versions",
     "unknown_type": "unknown_types",
     "length": "bad_lengths",
+    "motion": "unknown_motions",
     "value": "bad_values",
     "oversize": "oversize_frames",
 }
@@ -156,7 +157,8 @@ def test_frame_sizes() -> None:
     assert protocol.SENSOR_FRAME_BYTES == protocol.sensor_frame_bytes() == len(encode(SENSOR)) == 32
     assert VECTORS["max_frame_bytes"] == MAX_FRAME_BYTES
     assert all(protocol.frame_bytes(t) <= MAX_FRAME_BYTES for t in MsgType)
-    assert math.isclose(wire.wire_time_s(32, 115_200), 32 * 10 / 115_200)
+    assert math.isclose(wire.wire_time_s(32, 250_000), 32 * 10 / 250_000)
+    assert wire.DEFAULT_BAUD == 250_000
 
 
 @pytest.mark.parametrize(
@@ -169,11 +171,11 @@ def test_frame_sizes() -> None:
         (SensorFrame((20,) * 6 + (-5,), (0,) * 7, 1), r"ranges_mm\[6\]=-5 is outside"),
         (SensorFrame((20,) * 6 + (4001,), (0,) * 7, 1), r"ranges_mm\[6\]=4001 is outside 20..4000"),
         (SensorFrame((19,) * 7, (0,) * 7, 1), r"ranges_mm\[0\]=19"),
-        (SensorFrame((20,) * 7, (0x10,) + (0,) * 6, 1), r"status\[0\]=0x10 has bits outside"),
+        (SensorFrame((20,) * 7, (0x20,) + (0,) * 6, 1), r"status\[0\]=0x20 has bits outside"),
         (SensorFrame((20,) * 7, (1,) * 7, 1), r"status\[0\] says NO_ECHO but ranges_mm\[0\]=20"),
         (SensorFrame((20,) * 7, (0,) * 7, 1, seq=256), r"seq=256 is outside 0..255"),
         (SensorFrame((20,) * 7, (0,) * 7, True), r"device_time_us=True is a bool"),
-        (MotorCommand(4, 0, 0, 0), r"action=4 is not an Action"),
+        (MotorCommand(8, 0, 0, 0), r"action=8 is not a Motion \(0..7\)"),
         (MotorCommand(0, 1001, 0, 0), r"left_permille=1001 is outside -1000..1000"),
         (MotorCommand(0, 0, -1001, 0), r"right_permille=-1001 is outside"),
         (MotorCommand(0, 0, 0, -1), r"answers_seq=-1 is outside 0..255"),
@@ -181,7 +183,10 @@ def test_frame_sizes() -> None:
         (Heartbeat(float("nan")), r"uptime_ms is NaN"),
         (Heartbeat(None), r"uptime_ms=None \(NoneType\) is not an integer"),
         (DeviceStatus(0x0103, 0x10, 0, 0, 0, 0), r"fault_flags=0x0010 has bits outside"),
-        (DeviceStatus(0x0103, 0, 3, 0, 0, 0), r"watchdog=3 is not a WatchdogState"),
+        (DeviceStatus(0x0103, 0, 4, 0, 0, 0), r"watchdog=4 is not a WatchdogState"),
+        (DeviceStatus(1, 0, 0, 0, 0, 0, reset_cause=0x10), r"reset_cause=0x10 has bits outside"),
+        (DeviceStatus(1, 0, 0, 0, 0, 0, max_held_sweeps=16), r"max_held_sweeps=16 is outside 0..15"),
+        (DeviceStatus(1, 0, 0, 0, 0, 0, unknown_motions=256), r"unknown_motions=256 is outside"),
         (DeviceStatus(0x10000, 0, 0, 0, 0, 0), r"firmware_version=65536 is outside 0..65535"),
         (DeviceStatus(1, 0, 0, -1, 0, 0), r"crc_errors=-1 is outside"),
     ],
@@ -217,8 +222,8 @@ GARBAGE = {
     "oversize_run": b"\x01" * 500,
     "truncated_frame": encode(SENSOR)[:17],
     "bad_crc_frame": encode(SENSOR)[:-3] + b"\x55\x00",
-    "wrong_version_frame": frame_from_body(b"\x02\x03\x00\x01\x02\x03\x04"),
-    "unknown_type_frame": frame_from_body(b"\x01\x09\x00\x01\x02\x03\x04"),
+    "wrong_version_frame": frame_from_body(b"\x01\x03\x00\x01\x02\x03\x04"),
+    "unknown_type_frame": frame_from_body(b"\x02\x09\x00\x01\x02\x03\x04"),
     "lone_code_byte": b"\x05",
     "frame_tail": encode(SENSOR)[9:],
     "half_a_frame_then_delimiter": encode(SENSOR)[:12] + b"\x00",
@@ -346,7 +351,7 @@ def test_bench_protocol_through_the_cli_prints_json_with_the_keys() -> None:
         "decode_frames_per_s",
         "encode_frames_per_s",
         "sensor_frame_bytes",
-        "wire_ms_at_115200",
+        "sensor_frame_wire_ms",
         "fuzz_inputs",
         "fuzz_exceptions",
         "fuzz_corrupt_accepted",

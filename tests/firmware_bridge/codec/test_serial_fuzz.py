@@ -34,18 +34,21 @@ def sensor_frames(draw: st.DrawFn) -> SensorFrame:
         no_echo = draw(st.booleans())
         ranges.append(NO_ECHO_MM if no_echo else draw(st.integers(MIN_RANGE_MM, MAX_RANGE_MM)))
         # The NO_ECHO bit exactly with NO_ECHO_MM (fields.py), other bits at random.
-        status.append(draw(st.integers(0, 0x0F)) & ~0x01 | (0x01 if no_echo else 0))
+        status.append(draw(st.integers(0, 0x1F)) & ~0x01 | (0x01 if no_echo else 0))
     return SensorFrame(tuple(ranges), tuple(status), draw(u32), draw(u8))
 
 
 messages = st.one_of(
     sensor_frames(),
     st.builds(
-        MotorCommand, st.integers(0, 3), st.integers(-1000, 1000), st.integers(-1000, 1000), u8, u8
+        MotorCommand, st.integers(0, 7), st.integers(-1000, 1000), st.integers(-1000, 1000), u8, u8
     ),
     st.builds(Heartbeat, u32, u8),
-    st.builds(DeviceStatus, u16, st.integers(0, 0x0F), st.integers(0, 2), u16, u16, u32, u8),
-)
+    st.builds(
+        DeviceStatus, u16, st.integers(0, 0x0F), st.integers(0, 3), u16, u16, u32,
+        st.integers(0, 0x0F), st.integers(0, 15), u8, seq=u8,
+    ),
+)  # fmt: skip
 
 
 @settings(max_examples=300, deadline=None)
