@@ -86,7 +86,7 @@ uint8_t ed_payload_bytes(uint8_t type)
     case ED_SENSOR_RANGES: return 4u + 2u * ED_NUM_SENSORS + ED_NUM_SENSORS; /* 25 */
     case ED_MOTOR_COMMAND: return 6u;
     case ED_HEARTBEAT: return 4u;
-    case ED_DEVICE_STATUS: return 13u;
+    case ED_DEVICE_STATUS: return 16u;
     default: return 0u;
     }
 }
@@ -116,15 +116,18 @@ enum ed_reject ed_check_values(const struct ed_message *m)
         }
         return ED_OK;
     case ED_MOTOR_COMMAND:
-        if (m->u.motor.action > ED_RIGHT || !permille_ok(m->u.motor.left_permille) ||
-            !permille_ok(m->u.motor.right_permille))
+        if (m->u.motor.action >= ED_MOTION_COUNT)
+            return ED_REJECT_MOTION;
+        if (!permille_ok(m->u.motor.left_permille) || !permille_ok(m->u.motor.right_permille))
             return ED_REJECT_VALUE;
         return ED_OK;
     case ED_HEARTBEAT:
         return ED_OK;
     case ED_DEVICE_STATUS:
         if ((m->u.status.fault_flags & (uint16_t)~ED_FAULT_MASK) ||
-            m->u.status.watchdog > ED_WD_DISABLED)
+            m->u.status.watchdog > ED_WD_DISARMED ||
+            (m->u.status.reset_cause & (uint8_t)~ED_RESET_MASK) ||
+            m->u.status.max_held_sweeps > ED_MAX_HELD_SWEEPS_LIMIT)
             return ED_REJECT_VALUE;
         return ED_OK;
     default:
@@ -186,6 +189,9 @@ static size_t pack_body(const struct ed_message *m, uint8_t *body)
         p = put16(p, m->u.status.framing_errors);
         p = put32(p, m->u.status.commands_received);
         *p++ = m->u.status.watchdog;
+        *p++ = m->u.status.reset_cause;
+        *p++ = m->u.status.max_held_sweeps;
+        *p++ = m->u.status.unknown_motions;
         break;
     }
     return (size_t)(p - body);
@@ -234,6 +240,9 @@ static void unpack_payload(const uint8_t *p, struct ed_message *m)
         m->u.status.framing_errors = get16(p + 6);
         m->u.status.commands_received = get32(p + 8);
         m->u.status.watchdog = p[12];
+        m->u.status.reset_cause = p[13];
+        m->u.status.max_held_sweeps = p[14];
+        m->u.status.unknown_motions = p[15];
         break;
     }
 }

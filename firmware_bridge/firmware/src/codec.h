@@ -1,5 +1,5 @@
 /*
- * Wire codec of the echodrive serial protocol, version 1 (docs/protocol.md).
+ * Wire codec of the echodrive serial protocol, version 2 (docs/protocol.md).
  *
  * A frame on the wire is COBS(version | type | seq | payload | crc_hi | crc_lo)
  * followed by one 0x00. The CRC is CRC-16/GENIBUS over header and payload,
@@ -17,7 +17,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define ED_PROTOCOL_VERSION 1u
+#define ED_PROTOCOL_VERSION 2u
 #define ED_NUM_SENSORS 7u
 #define ED_HEADER_BYTES 3u /* version, type, seq */
 #define ED_CRC_BYTES 2u
@@ -38,16 +38,17 @@ enum ed_msg_type {
     ED_SENSOR_RANGES = 0x01, /* device -> host, 25-byte payload */
     ED_MOTOR_COMMAND = 0x02, /* host -> device, 6-byte payload */
     ED_HEARTBEAT = 0x03,     /* both, 4-byte payload */
-    ED_DEVICE_STATUS = 0x04  /* device -> host, 13-byte payload */
+    ED_DEVICE_STATUS = 0x04  /* device -> host, 16-byte payload */
 };
 
 /* SensorStatus bits, one byte per sensor. */
 enum {
-    ED_STATUS_NO_ECHO = 0x01, /* ping timed out; set exactly when the range is ED_NO_ECHO_MM */
+    ED_STATUS_NO_ECHO = 0x01, /* no echo within range; set exactly when the range is ED_NO_ECHO_MM */
     ED_STATUS_STUCK = 0x02,
-    ED_STATUS_TIMEOUT = 0x04, /* echo line stuck: sensor unplugged or broken */
+    ED_STATUS_TIMEOUT = 0x04, /* the echo line misbehaved: sensor unplugged or broken */
     ED_STATUS_STALE = 0x08,
-    ED_STATUS_MASK = 0x0F
+    ED_STATUS_HELD = 0x10, /* this sweep's ping missed: the sensor's last good reading, repeated */
+    ED_STATUS_MASK = 0x1F
 };
 
 /* FaultFlags bits of DEVICE_STATUS. */
@@ -59,8 +60,32 @@ enum {
     ED_FAULT_MASK = 0x000F
 };
 
-enum ed_watchdog_state { ED_WD_ARMED = 0, ED_WD_TRIPPED = 1, ED_WD_DISABLED = 2 };
-enum ed_action { ED_FORWARD = 0, ED_STOP = 1, ED_LEFT = 2, ED_RIGHT = 3 };
+/* DISARMED: since its last reset the device has had no STOP, and obeys no motion. */
+enum ed_watchdog_state { ED_WD_ARMED = 0, ED_WD_TRIPPED = 1, ED_WD_DISABLED = 2, ED_WD_DISARMED = 3 };
+
+/* ResetCause bits of DEVICE_STATUS: the ATmega328P's MCUSR bits; 0 = unknown. */
+enum {
+    ED_RESET_POWER_ON = 0x01,
+    ED_RESET_EXTERNAL = 0x02,
+    ED_RESET_BROWNOUT = 0x04,
+    ED_RESET_WATCHDOG = 0x08,
+    ED_RESET_MASK = 0x0F
+};
+#define ED_MAX_HELD_SWEEPS_LIMIT 15u /* largest max_held_sweeps: a 4-bit field on CAN */
+
+/* The action codes of MOTOR_COMMAND (echodrive/layout.py, Motion). Every code
+ * is duties to the device; STOP always means 0/0. */
+enum ed_motion {
+    ED_FORWARD = 0,
+    ED_STOP = 1,
+    ED_LEFT = 2,
+    ED_RIGHT = 3,
+    ED_SPIN_LEFT = 4,  /* turn on the spot, counter-clockwise */
+    ED_SPIN_RIGHT = 5, /* turn on the spot, clockwise */
+    ED_REVERSE = 6,    /* straight back, slowly */
+    ED_MANUAL = 7,     /* duties a person chose, any signs */
+    ED_MOTION_COUNT = 8
+};
 
 struct ed_sensor_ranges {
     uint32_t device_time_us; /* [us] device clock, wraps */
@@ -69,7 +94,7 @@ struct ed_sensor_ranges {
 };
 
 struct ed_motor_command {
-    uint8_t action;         /* enum ed_action */
+    uint8_t action;         /* enum ed_motion */
     uint8_t answers_seq;    /* seq of the SENSOR_RANGES frame answered */
     int16_t left_permille;  /* [permille] -1000..1000, negative: reverse */
     int16_t right_permille; /* [permille] -1000..1000 */
@@ -86,6 +111,9 @@ struct ed_device_status {
     uint16_t framing_errors;   /* [frames] saturating */
     uint32_t commands_received; /* [frames] wraps */
     uint8_t watchdog;          /* enum ed_watchdog_state */
+    uint8_t reset_cause;       /* ED_RESET_* bits of the last restart */
+    uint8_t max_held_sweeps;   /* [sweeps] 0..ED_MAX_HELD_SWEEPS_LIMIT */
+    uint8_t unknown_motions;   /* [frames] saturating */
 };
 
 struct ed_message {
@@ -109,7 +137,8 @@ enum ed_reject {
     ED_REJECT_UNKNOWN_TYPE = 5,
     ED_REJECT_LENGTH = 6, /* payload length wrong for the type */
     ED_REJECT_VALUE = 7,  /* a field outside its valid values */
-    ED_REJECT_COUNT = 8
+    ED_REJECT_MOTION = 8, /* a MOTOR_COMMAND action that is no enum ed_motion (checked first) */
+    ED_REJECT_COUNT = 9
 };
 
 /* CRC-16/GENIBUS (poly 0x1021, init 0xFFFF, MSB first, xorout 0xFFFF). */
@@ -128,7 +157,8 @@ long ed_cobs_decode(const uint8_t *in, size_t n, uint8_t *out, size_t cap);
 uint8_t ed_payload_bytes(uint8_t type);
 
 /* ED_OK if every field of m is in its valid values, else ED_REJECT_VALUE
- * (ED_REJECT_UNKNOWN_TYPE for a type that is not one of the four). */
+ * (ED_REJECT_MOTION for an unknown action code, ED_REJECT_UNKNOWN_TYPE for a
+ * type that is not one of the four). */
 enum ed_reject ed_check_values(const struct ed_message *m);
 
 /* The complete wire frame of m, trailing 0x00 included, into out; returns

@@ -26,7 +26,7 @@
 static const char *const type_names[] = {"?", "SENSOR_RANGES", "MOTOR_COMMAND", "HEARTBEAT",
                                          "DEVICE_STATUS"};
 static const char *const reject_names[ED_REJECT_COUNT] = {
-    "ok", "oversize", "framing", "crc", "version", "unknown_type", "length", "value"};
+    "ok", "oversize", "framing", "crc", "version", "unknown_type", "length", "value", "motion"};
 
 static long from_hex(const char *hex, uint8_t *out, size_t cap)
 {
@@ -81,10 +81,13 @@ static void print_message(const struct ed_message *m)
         break;
     default:
         printf(" firmware_version=%u fault_flags=%u crc_errors=%u framing_errors=%u "
-               "commands_received=%lu watchdog=%u",
+               "commands_received=%lu watchdog=%u reset_cause=%u max_held_sweeps=%u "
+               "unknown_motions=%u",
                (unsigned)m->u.status.firmware_version, (unsigned)m->u.status.fault_flags,
                (unsigned)m->u.status.crc_errors, (unsigned)m->u.status.framing_errors,
-               (unsigned long)m->u.status.commands_received, (unsigned)m->u.status.watchdog);
+               (unsigned long)m->u.status.commands_received, (unsigned)m->u.status.watchdog,
+               (unsigned)m->u.status.reset_cause, (unsigned)m->u.status.max_held_sweeps,
+               (unsigned)m->u.status.unknown_motions);
         break;
     }
     printf("\n");
@@ -152,6 +155,9 @@ static int set_field(struct ed_message *m, const char *key, const char *value)
         ONE("framing_errors", 0, 0xFFFF, m->u.status.framing_errors);
         ONE("commands_received", 0, 0xFFFFFFFFLL, m->u.status.commands_received);
         ONE("watchdog", 0, 0xFF, m->u.status.watchdog);
+        ONE("reset_cause", 0, 0xFF, m->u.status.reset_cause);
+        ONE("max_held_sweeps", 0, 0xFF, m->u.status.max_held_sweeps);
+        ONE("unknown_motions", 0, 0xFF, m->u.status.unknown_motions);
         break;
     }
 #undef ONE
@@ -218,12 +224,14 @@ static void cmd_stream(const uint8_t *data, long n)
     for (unsigned t = 0; t < 4; t++)
         gaps += s->seq_gaps_by_type[t];
     printf("stats frames_ok=%lu framing_errors=%lu crc_errors=%lu bad_versions=%lu "
-           "unknown_types=%lu bad_lengths=%lu bad_values=%lu oversize_frames=%lu seq_gaps=%lu "
-           "seq_repeats=%lu bytes_discarded=%lu buffered_bytes=%u seq_gaps_by_type=",
+           "unknown_types=%lu bad_lengths=%lu unknown_motions=%lu bad_values=%lu "
+           "oversize_frames=%lu seq_gaps=%lu seq_repeats=%lu bytes_discarded=%lu "
+           "buffered_bytes=%u seq_gaps_by_type=",
            (unsigned long)s->frames_ok, (unsigned long)s->rejects[ED_REJECT_FRAMING],
            (unsigned long)s->rejects[ED_REJECT_CRC], (unsigned long)s->rejects[ED_REJECT_VERSION],
            (unsigned long)s->rejects[ED_REJECT_UNKNOWN_TYPE],
-           (unsigned long)s->rejects[ED_REJECT_LENGTH], (unsigned long)s->rejects[ED_REJECT_VALUE],
+           (unsigned long)s->rejects[ED_REJECT_LENGTH], (unsigned long)s->rejects[ED_REJECT_MOTION],
+           (unsigned long)s->rejects[ED_REJECT_VALUE],
            (unsigned long)s->rejects[ED_REJECT_OVERSIZE], (unsigned long)gaps,
            (unsigned long)s->seq_repeats, (unsigned long)s->bytes_discarded, (unsigned)d.len);
     const char *sep = "";

@@ -28,8 +28,8 @@ TYPES = {SensorFrame: "SENSOR_RANGES", MotorCommand: "MOTOR_COMMAND",
          Heartbeat: "HEARTBEAT", DeviceStatus: "DEVICE_STATUS"}  # fmt: skip
 LISTS = ("ranges_mm", "status")
 STAT_KEYS = ("frames_ok", "framing_errors", "crc_errors", "bad_versions", "unknown_types",
-             "bad_lengths", "bad_values", "oversize_frames", "seq_gaps", "seq_repeats",
-             "bytes_discarded")  # fmt: skip
+             "bad_lengths", "unknown_motions", "bad_values", "oversize_frames", "seq_gaps",
+             "seq_repeats", "bytes_discarded")  # fmt: skip
 
 
 def _vectors() -> dict:
@@ -175,13 +175,16 @@ def test_stream_vectors_give_their_messages_and_counters(codec: Path) -> None:
     [
         ("SENSOR_RANGES", {"ranges_mm": [4001, 20, 20, 20, 20, 20, 20], "status": [0] * 7}),
         ("SENSOR_RANGES", {"ranges_mm": [19, 20, 20, 20, 20, 20, 20], "status": [0] * 7}),
-        ("SENSOR_RANGES", {"ranges_mm": [20] * 7, "status": [0x10, 0, 0, 0, 0, 0, 0]}),
+        ("SENSOR_RANGES", {"ranges_mm": [20] * 7, "status": [0x20, 0, 0, 0, 0, 0, 0]}),
         ("SENSOR_RANGES", {"ranges_mm": [20] * 7, "status": [1, 0, 0, 0, 0, 0, 0]}),
-        ("MOTOR_COMMAND", {"action": 4}),
+        ("MOTOR_COMMAND", {"action": 8}),
+        ("MOTOR_COMMAND", {"action": 255}),
         ("MOTOR_COMMAND", {"action": 0, "left_permille": 1001}),
         ("MOTOR_COMMAND", {"action": 0, "right_permille": -1001}),
-        ("DEVICE_STATUS", {"watchdog": 3}),
+        ("DEVICE_STATUS", {"watchdog": 4}),
         ("DEVICE_STATUS", {"fault_flags": 0x10}),
+        ("DEVICE_STATUS", {"reset_cause": 0x10}),
+        ("DEVICE_STATUS", {"max_held_sweeps": 16}),
     ],
 )
 def test_encoder_refuses_values_outside_the_protocol(codec: Path, kind: str, fields: dict) -> None:
@@ -190,15 +193,17 @@ def test_encoder_refuses_values_outside_the_protocol(codec: Path, kind: str, fie
 
 def _random_message(rng: random.Random) -> object:
     ranges = [rng.choice([0xFFFF, 20, 4000, rng.randint(20, 4000)]) for _ in range(7)]
-    status = [1 if r == 0xFFFF else rng.choice([0, 2, 4, 8]) for r in ranges]
+    status = [(1 if r == 0xFFFF else rng.choice([0, 2, 4, 8])) | rng.choice([0, 0x10])
+              for r in ranges]  # fmt: skip
     seq = rng.randint(0, 255)
     return rng.choice([
         SensorFrame(tuple(ranges), tuple(status), rng.getrandbits(32), seq),
-        MotorCommand(rng.randint(0, 3), rng.randint(-1000, 1000), rng.randint(-1000, 1000),
+        MotorCommand(rng.randint(0, 7), rng.randint(-1000, 1000), rng.randint(-1000, 1000),
                      rng.randint(0, 255), seq),
         Heartbeat(rng.getrandbits(32), seq),
-        DeviceStatus(rng.getrandbits(16), rng.randint(0, 15), rng.randint(0, 2),
-                     rng.getrandbits(16), rng.getrandbits(16), rng.getrandbits(32), seq),
+        DeviceStatus(rng.getrandbits(16), rng.randint(0, 15), rng.randint(0, 3),
+                     rng.getrandbits(16), rng.getrandbits(16), rng.getrandbits(32),
+                     rng.randint(0, 15), rng.randint(0, 15), rng.getrandbits(8), seq=seq),
     ])  # fmt: skip
 
 
