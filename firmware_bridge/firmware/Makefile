@@ -3,6 +3,10 @@
 #   make                          firmware ELF and HEX in build/
 #   make size                     flash and RAM use (avr-size)
 #   make flash PORT=/dev/ttyACM0  upload through the board's bootloader (avrdude)
+#   make fuses                    brown-out detection at 4.3 V (extended fuse 0xFC), through an
+#                                 ISP programmer (FUSE_PROGRAMMER=usbasp, or stk500v1 for an
+#                                 Arduino as ISP with FUSE_PORT=...); a bootloader cannot write fuses
+#   make BAUD=115200              the UART at 115,200 bit/s (default 250,000), in build-115200/
 #   make STALL_TEST=1             test build with the deliberate stall trigger, in build-stall/
 #   make fil                      the simavr firmware-in-the-loop harness, build-host/fil_harness
 #   make codec-test               the host-compiled codec test program, build-host/codec_vectors
@@ -18,13 +22,25 @@ F_CPU := 16000000UL
 UPLOAD_BAUD ?= 115200
 PROGRAMMER ?= arduino
 PORT ?= /dev/ttyACM0
+# Extended fuse: BODLEVEL = 100, brown-out reset at 4.3 V (typ., 4.1..4.5 V); the
+# unused bits 7..3 read back as 1 (datasheet "Fuse Bits", "BODLEVEL Fuse Coding").
+# The Uno ships with 0xFD, 2.7 V, below the 3.8 V a 16 MHz 328P needs.
+EFUSE := 0xFC
+FUSE_PROGRAMMER ?= usbasp
+FUSE_PORT ?= usb
 
 ifeq ($(STALL_TEST),1)
 BUILD ?= build-stall
 DEFS := -DECHODRIVE_TEST_STALL
+else ifdef BAUD
+BUILD ?= build-$(BAUD)
+DEFS :=
 else
 BUILD ?= build
 DEFS :=
+endif
+ifdef BAUD
+DEFS += -DED_UART_BAUD=$(BAUD)UL
 endif
 HOST_BUILD ?= build-host
 
@@ -52,7 +68,7 @@ SKETCH_OUT ?= $(SKETCH)
 SKETCH_SRC := src/app.c src/app.h src/board.h src/board_avr.c src/board_config.h \
               src/codec.c src/codec.h src/device.c src/device.h
 
-.PHONY: all size flash fil codec-test arduino clean
+.PHONY: all size flash fuses fil codec-test arduino clean
 
 all: $(ELF) $(BUILD)/echodrive.hex
 
@@ -74,6 +90,9 @@ size: $(ELF)
 flash: $(BUILD)/echodrive.hex
 	avrdude -p m328p -c $(PROGRAMMER) -P $(PORT) -b $(UPLOAD_BAUD) -D -U flash:w:$<:i
 
+fuses:
+	avrdude -p m328p -c $(FUSE_PROGRAMMER) -P $(FUSE_PORT) -U efuse:w:$(EFUSE):m
+
 fil: $(HOST_BUILD)/fil_harness
 
 $(HOST_BUILD)/fil_harness: $(FIL_SRC) $(FIL_HEADERS) | $(HOST_BUILD)
@@ -91,4 +110,4 @@ arduino: $(SKETCH_SRC)
 	[ "$(abspath $(SKETCH_OUT))" = "$(abspath $(SKETCH))" ] || cp $(SKETCH)/echodrive_firmware.ino $(SKETCH_OUT)/
 
 clean:
-	rm -rf build build-stall build-host $(SKETCH)/src
+	rm -rf build build-stall build-[0-9]* build-host $(SKETCH)/src

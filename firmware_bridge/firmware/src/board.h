@@ -10,21 +10,13 @@
 
 #include <stdint.h>
 
-/* Cause of the last reset, as the MCUSR bits of the ATmega328P datasheet
- * ("MCUSR - MCU Status Register"). */
-enum {
-    ED_RESET_POWER_ON = 0x01,
-    ED_RESET_EXTERNAL = 0x02,
-    ED_RESET_BROWNOUT = 0x04,
-    ED_RESET_WATCHDOG = 0x08
-};
-
 /* Echo edges captured since the last board_echo_take() of that sensor. */
 enum { ED_ECHO_ROSE = 0x01, ED_ECHO_FELL = 0x02 };
 
 /* Pins, timers, UART and interrupts; motors are off when it returns. */
 void board_init(void);
-/* Reset cause bits (ED_RESET_*) saved at boot. */
+/* Cause of the last reset, saved at boot: the ED_RESET_* bits of codec.h,
+ * which are the ATmega328P's MCUSR bits; 0 if a bootloader cleared them. */
 uint8_t board_reset_flags(void);
 /* [us] since boot; wraps after 71.6 min like device_time_us. */
 uint32_t board_micros(void);
@@ -54,5 +46,10 @@ uint8_t board_take_rx_overflow(void);
 void board_watchdog_kick(void);
 /* Sleep until the next interrupt (at the latest the 1 ms tick). */
 void board_idle(void);
+
+#ifdef ECHODRIVE_TEST_STALL
+/* Test builds only: interrupts off for about us [us], as a slow interrupt would hold them. */
+void board_test_block_interrupts(uint16_t us);
+#endif
 
 #endif

@@ -16,6 +16,7 @@
 
 #include "board.h"
 #include "board_config.h"
+#include "codec.h"
 
 #if ED_PIN_MOTOR_L_PWM != ED_PIN(B, 1) || ED_PIN_MOTOR_R_PWM != ED_PIN(B, 2)
 #error "motor PWM pins must be OC1A (PB1) and OC1B (PB2): Timer1 drives them"
@@ -24,6 +25,9 @@
     F_CPU / ED_TIMER1_PRESCALER != 2000000UL
 #error "Timer1 must tick at 2 MHz (micros = ticks / 2) and wrap once per ED_TICK_US"
 #endif
+_Static_assert(_BV(PORF) == ED_RESET_POWER_ON && _BV(EXTRF) == ED_RESET_EXTERNAL &&
+                   _BV(BORF) == ED_RESET_BROWNOUT && _BV(WDRF) == ED_RESET_WATCHDOG,
+               "the wire's ResetCause bits must be the MCUSR bits");
 
 /* Data-space addresses of a port's registers: PINB 0x23, DDRB 0x24, PORTB
  * 0x25, and 3 more per port for C and D; PCMSK0..2 at 0x6B..0x6D (datasheet
@@ -39,8 +43,8 @@
 #define IS_HIGH(pin) ((PIN_R(pin) & MASK(pin)) != 0)
 
 /* Ring buffers, sizes powers of two. RX: the loop drains it at least every
- * 1 ms while 11.5 bytes arrive per ms at 115200 bit/s; 64 holds a whole
- * maximum frame. TX: a sensor frame (32 bytes) and two status frames (20
+ * 1 ms while 25 bytes arrive per ms at 250,000 bit/s; 64 holds a whole
+ * maximum frame. TX: a sensor frame (32 bytes) and two status frames (23
  * each) queued at once still fit. */
 #define RX_SIZE 64u
 #define TX_SIZE 128u
@@ -54,13 +58,20 @@ static volatile uint32_t echo_rise_us[7], echo_fall_us[7];
 static uint16_t duty_ocr[2];
 static uint8_t duty_mode[2], dir_rev[2]; /* [0] left (OC1A), [1] right (OC1B) */
 
+/* Timer1's 16-bit registers (TCNT1, OCR1A/B, ICR1) are written as two byte
+ * stores through one TEMP byte they share; reading TCNT1 (board_micros, in
+ * the echo interrupt too) overwrites it. An interrupt between the stores
+ * would put its TCNT1 high byte in the register: every such write is in an
+ * ATOMIC_BLOCK (datasheet "Accessing 16-bit Registers"; avr-libc FAQ). The
+ * firmware tests check that none is outside one. */
+
 /* Before main and before .data/.bss are set up: keep the reset cause and
  * stop the watchdog, which stays on at the shortest period after a
  * watchdog reset (avr-libc <avr/wdt.h> documentation). */
 void ed_early_init(void) __attribute__((naked, used, section(".init3")));
 void ed_early_init(void)
 {
-    reset_flags = MCUSR;
+    reset_flags = MCUSR & ED_RESET_MASK; /* 0 if a bootloader cleared it (Optiboot does) */
     MCUSR = 0;
     wdt_disable();
 }
@@ -181,10 +192,13 @@ static void pwm_set(uint8_t ch, uint16_t p)
     if (mode == duty_mode[ch] && ocr == duty_ocr[ch])
         return;
     if (mode == PWM_ON) {
-        if (ch)
-            OCR1B = ocr; /* double-buffered: takes effect at the next BOTTOM */
-        else
-            OCR1A = ocr;
+        ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
+        {
+            if (ch)
+                OCR1B = ocr; /* double-buffered: takes effect at the next BOTTOM */
+            else
+                OCR1A = ocr;
+        }
         TCCR1A |= com; /* clear on compare match, set at BOTTOM */
     } else {
         /* 0 and 1000 permille are constant levels from the port, without
@@ -319,7 +333,15 @@ static void pins_init(void)
     OUTPUT(ED_PIN_TRIG_C);
     LOW(ED_PIN_LED);
     OUTPUT(ED_PIN_LED);
-    /* Echo pins stay inputs without pull-up: the HC-SR04 drives them. */
+    /* Echo pins are inputs with pull-ups (PORT bit set): an HC-SR04 drives
+     * its line low and high, an absent one leaves it high, never floating. */
+    HIGH(ED_PIN_ECHO0);
+    HIGH(ED_PIN_ECHO1);
+    HIGH(ED_PIN_ECHO2);
+    HIGH(ED_PIN_ECHO3);
+    HIGH(ED_PIN_ECHO4);
+    HIGH(ED_PIN_ECHO5);
+    HIGH(ED_PIN_ECHO6);
 }
 
 static void echo_interrupts_init(void)
@@ -346,15 +368,16 @@ void board_init(void)
      * cycle and one overflow interrupt per 1 ms; outputs connected per
      * channel in pwm_set. */
     TCCR1A = _BV(WGM11);
-    ICR1 = (uint16_t)(ED_PWM_STEPS - 1u);
-    TCNT1 = 0;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
+    {
+        ICR1 = (uint16_t)(ED_PWM_STEPS - 1u);
+        TCNT1 = 0;
+    }
     TCCR1B = _BV(WGM13) | _BV(WGM12) | _BV(CS11);
     TIMSK1 = _BV(TOIE1);
-    /* UART0: double speed, UBRR = F_CPU / (8 baud) - 1 rounded = 16 at
-     * 16 MHz: 117647 bit/s, +2.1 % (datasheet "Examples of Baud Rate
-     * Setting"), 8N1, receive interrupt on. */
+    /* UART0: double speed, ED_UART_UBRR (board_config.h), 8N1, receive interrupt on. */
     UCSR0A = _BV(U2X0);
-    UBRR0 = (uint16_t)((F_CPU + 4u * ED_UART_BAUD) / (8u * ED_UART_BAUD) - 1u);
+    UBRR0 = (uint16_t)ED_UART_UBRR;
     UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
     UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
     echo_interrupts_init();
@@ -372,3 +395,14 @@ void board_idle(void)
     set_sleep_mode(SLEEP_MODE_IDLE); /* timers and UART keep running */
     sleep_mode();
 }
+
+#ifdef ECHODRIVE_TEST_STALL
+void board_test_block_interrupts(uint16_t us)
+{
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
+    {
+        for (uint16_t i = 0; i < us / 100u; i++)
+            _delay_us(100);
+    }
+}
+#endif

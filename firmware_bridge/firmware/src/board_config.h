@@ -14,9 +14,26 @@
 #define ECHODRIVE_BOARD_CONFIG_H
 
 #ifndef F_CPU
-#define F_CPU 16000000UL /* [Hz] crystal of the Uno/Nano */
+/* [Hz] the Uno's 16 MHz ceramic resonator (+-0.5 %; the Uno's USB bridge has
+ * the crystal), a crystal on most Nanos */
+#define F_CPU 16000000UL
 #endif
-#define ED_UART_BAUD 115200UL /* [bit/s] docs/protocol.md default, 8N1 */
+/* [bit/s] UART rate, 8N1 (docs/protocol.md): 250,000 is exact at 16 MHz
+ * (UBRR 7 with U2X). `make BAUD=115200` builds 115,200, which the AVR
+ * makes 2.1 % fast (UBRR 16 with U2X: 117,647 bit/s); docs/firmware.md,
+ * "Baud rate". */
+#ifndef ED_UART_BAUD
+#define ED_UART_BAUD 250000UL
+#endif
+/* UART0 in double speed (U2X): UBRR = F_CPU / (8 baud) - 1, rounded, and
+ * the rate it makes (datasheet "Examples of Baud Rate Setting"). More than
+ * 2.5 % off, a receiver misreads bytes: such a rate does not build. */
+#define ED_UART_UBRR ((F_CPU + 4u * ED_UART_BAUD) / (8u * ED_UART_BAUD) - 1u)
+#define ED_UART_ACTUAL_BAUD (F_CPU / (8u * (ED_UART_UBRR + 1u))) /* [bit/s] */
+#if ED_UART_ACTUAL_BAUD * 1000u > ED_UART_BAUD * 1025u || \
+    ED_UART_ACTUAL_BAUD * 1000u < ED_UART_BAUD * 975u
+#error "ED_UART_BAUD is more than 2.5 % off what the UART can make from F_CPU"
+#endif
 
 #define ED_PORT_B 0
 #define ED_PORT_C 1
@@ -44,6 +61,10 @@
 #define ED_PIN_MOTOR_R_PWM ED_PIN(B, 2) /* D10 = OC1B */
 /* DIR level that means reverse (negative permille); the other is forward. */
 #define ED_DIR_REVERSE_LEVEL 1
+/* [ms] A motor whose duty changes sign first stays at 0 this long, so a
+ * spinning motor is never driven the other way at once (about twice its
+ * stall current). 50..100 ms; docs/firmware.md, "Motor slew rule". */
+#define ED_REVERSE_DEAD_TIME_MS 60u
 
 /* HC-SR04 triggers: one line per firing slot, shared by the sensors of the
  * slot (they are fired together anyway). */
@@ -55,20 +76,28 @@
 
 /* HC-SR04 echoes, sensor index 0 = rightmost (-75 deg) .. 6 = leftmost
  * (+75 deg), as echodrive/layout.py. Each is a pin-change interrupt pin
- * (PCINT8..13 on port C, PCINT4 on port B). */
+ * (PCINT8..13 on port C, PCINT21 on port D), inputs with the AVR's pull-up
+ * on: an unplugged or broken wire reads high, a stuck line, never noise
+ * that looks like a range. */
 #define ED_PIN_ECHO0 ED_PIN(C, 0) /* A0, -75 deg */
 #define ED_PIN_ECHO1 ED_PIN(C, 1) /* A1, -60 deg */
 #define ED_PIN_ECHO2 ED_PIN(C, 2) /* A2, -30 deg */
 #define ED_PIN_ECHO3 ED_PIN(C, 3) /* A3,   0 deg */
 #define ED_PIN_ECHO4 ED_PIN(C, 4) /* A4, +30 deg */
 #define ED_PIN_ECHO5 ED_PIN(C, 5) /* A5, +60 deg */
-#define ED_PIN_ECHO6 ED_PIN(B, 4) /* D12, +75 deg */
+#define ED_PIN_ECHO6 ED_PIN(D, 5) /* D5, +75 deg */
 #define ED_ECHO_PINS                                                                     \
     {ED_PIN_ECHO0, ED_PIN_ECHO1, ED_PIN_ECHO2, ED_PIN_ECHO3, ED_PIN_ECHO4, ED_PIN_ECHO5, \
      ED_PIN_ECHO6}
 
-#define ED_PIN_LED ED_PIN(B, 5) /* D13, the Uno's on-board LED: lit while commands drive the motors */
-/* Free: D5 (PD5), D6 (PD6), D11 (PB3). */
+/* Lit while commands drive the motors: an LED and 1 kOhm to GND on D6 (the
+ * Uno's on-board LED is on D13, which the SPI bus takes). */
+#define ED_PIN_LED ED_PIN(D, 6) /* D6 */
+/* Free for an MCP2515 CAN controller: D11 MOSI (PB3), D12 MISO (PB4), D13
+ * SCK (PB5), the ATmega328P's SPI pins. Its chip select takes D6 in a CAN
+ * build (the LED goes). D10 (PB2, SPI's SS) stays OC1B, the right motor's
+ * PWM: Timer1's two outputs are fixed to PB1 and PB2, and as an output SS
+ * keeps the SPI master mode. docs/firmware.md, "Wiring". */
 
 /* Timer1: the clock and the motor PWM. Fast PWM mode 14 (TOP = ICR1 =
  * 1999) at F_CPU / 8 = 2 MHz: 0.5 us ticks, one PWM cycle and one overflow
@@ -86,5 +115,12 @@
  * lets it expire; the reset then stops the motors, well inside the
  * 250 ms of the protocol's motor watchdog. */
 #define ED_WDT_PRESCALE 3
+
+/* [sweeps] A ping that misses (no echo rose within its window, or the line
+ * was still high from the last one) repeats the sensor's last good reading
+ * with HELD for at most this many sweeps in a row; then it reads TIMEOUT.
+ * Reported in DEVICE_STATUS (max_held_sweeps, 0..15); the emulator's
+ * firmware_bridge/device/config.py MAX_HELD_SWEEPS is the same. */
+#define ED_MAX_HELD_SWEEPS 2u
 
 #endif

@@ -7,6 +7,15 @@
 #include <string.h>
 
 #include "board.h"
+#include "board_config.h"
+
+#if ED_REVERSE_DEAD_TIME_MS < 50 || ED_REVERSE_DEAD_TIME_MS > 100
+#error "ED_REVERSE_DEAD_TIME_MS must be 50..100 ms"
+#endif
+#if ED_MAX_HELD_SWEEPS > ED_MAX_HELD_SWEEPS_LIMIT
+#error "ED_MAX_HELD_SWEEPS must fit DEVICE_STATUS's 4-bit max_held_sweeps"
+#endif
+#define REVERSE_DEAD_TIME_US (ED_REVERSE_DEAD_TIME_MS * 1000UL)
 
 static const uint32_t slot_offset_us[ED_SLOTS] = ED_SLOT_OFFSETS_US;
 static const uint8_t slot_sensors[ED_SLOTS] = ED_SLOT_SENSORS;
@@ -36,7 +45,8 @@ static uint16_t saturate16(uint32_t v)
 static void send_status(struct ed_device *d)
 {
     struct ed_message m;
-    uint32_t crc = d->rx.stats.rejects[ED_REJECT_CRC];
+    const uint32_t *rejects = d->rx.stats.rejects;
+    uint32_t motions = rejects[ED_REJECT_MOTION];
     m.type = ED_DEVICE_STATUS;
     m.seq = d->status_seq;
     m.u.status.firmware_version = ED_FIRMWARE_VERSION;
@@ -45,22 +55,59 @@ static void send_status(struct ed_device *d)
         m.u.status.fault_flags |= ED_FAULT_WATCHDOG_TRIPPED;
     if (d->sensor_fault)
         m.u.status.fault_flags |= ED_FAULT_SENSOR;
-    m.u.status.crc_errors = saturate16(crc);
+    m.u.status.crc_errors = saturate16(rejects[ED_REJECT_CRC]);
     /* As the emulator: every other dropped frame counts as a framing error. */
-    m.u.status.framing_errors = saturate16(ed_decoder_dropped(&d->rx) - crc);
+    m.u.status.framing_errors =
+        saturate16(ed_decoder_dropped(&d->rx) - rejects[ED_REJECT_CRC] - motions);
     m.u.status.commands_received = d->commands_received;
     m.u.status.watchdog = d->watchdog;
+    m.u.status.reset_cause = d->reset_cause;
+    m.u.status.max_held_sweeps = ED_MAX_HELD_SWEEPS;
+    m.u.status.unknown_motions = motions > 0xFFu ? 0xFFu : (uint8_t)motions;
     if (send(d, &m)) {
         d->status_seq++;
         d->latched_faults = 0; /* latched faults are reported once */
     }
 }
 
-static void set_motors(struct ed_device *d, int16_t left, int16_t right)
+/* -- motors: the commanded duty, through 0 for a reversal ---------------------- */
+
+static int8_t sign_of(int16_t permille)
 {
-    d->left_permille = left;
-    d->right_permille = right;
-    board_motors(left, right);
+    return permille > 0 ? 1 : (permille < 0 ? -1 : 0);
+}
+
+/* Bring the pins to the commanded duties: at once, except that a channel
+ * changing direction stays at 0 until it has been there REVERSE_DEAD_TIME_US. */
+static void drive_motors(struct ed_device *d, uint32_t now)
+{
+    uint8_t changed = 0;
+    for (uint8_t ch = 0; ch < 2; ch++) {
+        if (d->out[ch] == 0 && d->last_sign[ch] != 0 &&
+            since(now, d->zero_since_us[ch]) >= (int32_t)REVERSE_DEAD_TIME_US)
+            d->last_sign[ch] = 0; /* at 0 long enough: either direction may follow */
+        int16_t out = d->target[ch];
+        int8_t s = sign_of(out);
+        if (s != 0 && d->last_sign[ch] != 0 && s != d->last_sign[ch])
+            out = 0; /* reversing: through 0 first */
+        if (out == d->out[ch])
+            continue;
+        if (out == 0)
+            d->zero_since_us[ch] = now;
+        else
+            d->last_sign[ch] = sign_of(out);
+        d->out[ch] = out;
+        changed = 1;
+    }
+    if (changed)
+        board_motors(d->out[0], d->out[1]);
+}
+
+static void set_motors(struct ed_device *d, int16_t left, int16_t right, uint32_t now)
+{
+    d->target[0] = left;
+    d->target[1] = right;
+    drive_motors(d, now);
 }
 
 void ed_device_init(struct ed_device *d, uint32_t now_us, uint8_t reset_flags)
@@ -68,11 +115,12 @@ void ed_device_init(struct ed_device *d, uint32_t now_us, uint8_t reset_flags)
     static const uint8_t flush = 0x00;
     memset(d, 0, sizeof *d);
     ed_decoder_init(&d->rx);
-    d->watchdog = ED_WD_ARMED;
+    d->watchdog = ED_WD_DISARMED; /* after any reset: no motion until a STOP */
+    d->reset_cause = reset_flags & ED_RESET_MASK;
     d->sweep_start_us = now_us;
     if (reset_flags & ED_RESET_BROWNOUT)
         d->latched_faults |= ED_FAULT_BROWNOUT;
-    set_motors(d, 0, 0);
+    board_motors(0, 0);
     /* The greeting: a delimiter ends whatever the line carried before the
      * (re)start, then who we are. A host that opens the port later hears
      * the status of the next second. */
@@ -88,9 +136,9 @@ static void feed_watchdog(struct ed_device *d, uint32_t now)
     d->last_command_us = now;
     d->fed = 1;
     board_led(1);
-    if (d->watchdog == ED_WD_TRIPPED) {
+    if (d->watchdog != ED_WD_ARMED) {
         d->watchdog = ED_WD_ARMED;
-        send_status(d); /* tell the host the watchdog is armed again */
+        send_status(d); /* tell the host the watchdog is armed (again) */
     }
 }
 
@@ -101,14 +149,14 @@ static void handle_command(struct ed_device *d, const struct ed_message *m, uint
     if (c->action != ED_STOP) {
         uint8_t age = (uint8_t)(d->last_sent_seq - c->answers_seq);
         uint8_t repeat = d->command_seen && m->seq == d->last_command_seq;
-        if (!d->sent_any || age > ED_MAX_ANSWER_AGE || repeat) {
+        if (d->watchdog == ED_WD_DISARMED || !d->sent_any || age > ED_MAX_ANSWER_AGE || repeat) {
             d->commands_ignored++;
             return;
         }
-        set_motors(d, c->left_permille, c->right_permille);
+        set_motors(d, c->left_permille, c->right_permille, now);
     } else {
-        /* STOP is applied whatever its seq or answers_seq, and means 0 duty. */
-        set_motors(d, 0, 0);
+        /* STOP is applied whatever its seq or answers_seq, means 0 duty, and arms. */
+        set_motors(d, 0, 0, now);
     }
     d->command_seen = 1;
     d->last_command_seq = m->seq;
@@ -124,6 +172,8 @@ static void handle(struct ed_device *d, const struct ed_message *m, uint32_t now
         if (m->u.heartbeat.uptime_ms == ED_TEST_STALL_MAGIC)
             for (volatile uint8_t forever = 1; forever;) {
             }
+        if (m->u.heartbeat.uptime_ms == ED_TEST_BLOCK_MAGIC)
+            board_test_block_interrupts(ED_TEST_BLOCK_US);
 #endif
     }
     /* SENSOR_RANGES or DEVICE_STATUS from the host mean nothing here. */
@@ -167,6 +217,31 @@ static void resolve(struct ed_device *d, uint8_t i, uint16_t mm, uint8_t status)
     d->resolved |= bit;
 }
 
+/* An echo was measured: the reading, and the one a later miss may repeat. */
+static void measured(struct ed_device *d, uint8_t i, uint16_t mm, uint8_t status)
+{
+    d->good_mm[i] = mm;
+    d->good_status[i] = status;
+    d->held[i] = 0;
+    d->have_good |= (uint8_t)(1u << i);
+    resolve(d, i, mm, status);
+}
+
+/* This sweep's ping of sensor i missed: the last good reading with HELD,
+ * ED_MAX_HELD_SWEEPS times in a row at most; then TIMEOUT until an echo
+ * is measured again. */
+static void missed(struct ed_device *d, uint8_t i)
+{
+    uint8_t bit = (uint8_t)(1u << i);
+    if ((d->have_good & bit) && d->held[i] < ED_MAX_HELD_SWEEPS) {
+        d->held[i]++;
+        resolve(d, i, d->good_mm[i], (uint8_t)(d->good_status[i] | ED_STATUS_HELD));
+        return;
+    }
+    d->have_good &= (uint8_t)~bit;
+    resolve(d, i, ED_NO_ECHO_MM, ED_STATUS_NO_ECHO | ED_STATUS_TIMEOUT);
+}
+
 static void fire_slot(struct ed_device *d, uint8_t slot, uint32_t now)
 {
     uint8_t mask = slot_sensors[slot];
@@ -176,8 +251,8 @@ static void fire_slot(struct ed_device *d, uint8_t slot, uint32_t now)
         uint8_t bit = (uint8_t)(1u << i);
         if (!(mask & bit))
             continue;
-        if (stuck & bit) { /* the echo line never went low since the last ping */
-            resolve(d, i, ED_NO_ECHO_MM, ED_STATUS_NO_ECHO | ED_STATUS_TIMEOUT);
+        if (stuck & bit) { /* the line is still high: busy, unplugged or broken */
+            missed(d, i);
             continue;
         }
         d->fire_us[i] = now;
@@ -202,7 +277,7 @@ static void update_echoes(struct ed_device *d, uint32_t now)
                 d->rise_us[i] = rise;
                 d->echo_high |= bit;
             } else if (since(now, d->fire_us[i]) > (int32_t)ED_ECHO_RISE_TIMEOUT_US) {
-                resolve(d, i, ED_NO_ECHO_MM, ED_STATUS_NO_ECHO | ED_STATUS_TIMEOUT);
+                missed(d, i);
                 continue;
             }
         }
@@ -210,9 +285,9 @@ static void update_echoes(struct ed_device *d, uint32_t now)
             continue;
         if (ev & ED_ECHO_FELL) {
             ed_range_from_echo(fall - d->rise_us[i], &mm, &st);
-            resolve(d, i, mm, st);
+            measured(d, i, mm, st);
         } else if (since(now, d->rise_us[i]) >= (int32_t)ED_NO_ECHO_US) {
-            resolve(d, i, ED_NO_ECHO_MM, ED_STATUS_NO_ECHO);
+            measured(d, i, ED_NO_ECHO_MM, ED_STATUS_NO_ECHO);
         }
     }
 }
@@ -220,10 +295,10 @@ static void update_echoes(struct ed_device *d, uint32_t now)
 static void send_sweep(struct ed_device *d, uint32_t now)
 {
     struct ed_message m;
-    /* A ping still unresolved at the end of its sweep has not answered. */
+    /* A ping still unresolved at the end of its sweep has missed. */
     for (uint8_t i = 0; i < ED_NUM_SENSORS; i++)
         if (!(d->resolved & (1u << i)))
-            resolve(d, i, ED_NO_ECHO_MM, ED_STATUS_NO_ECHO | ED_STATUS_TIMEOUT);
+            missed(d, i);
     d->sensor_fault = 0;
     for (uint8_t i = 0; i < ED_NUM_SENSORS; i++)
         if (d->sweep.status[i] & ED_STATUS_TIMEOUT)
@@ -269,7 +344,7 @@ static void check_watchdog(struct ed_device *d, uint32_t now)
         return; /* motors are already stopped at boot and after a trip */
     if (since(now, d->last_command_us) >= (int32_t)ED_WATCHDOG_US) {
         d->watchdog = ED_WD_TRIPPED;
-        set_motors(d, 0, 0);
+        set_motors(d, 0, 0, now);
         board_led(0);
         send_status(d);
     }
@@ -282,6 +357,7 @@ void ed_device_poll(struct ed_device *d)
     update_echoes(d, now);
     run_schedule(d, now);
     check_watchdog(d, now);
+    drive_motors(d, now); /* a reversal waiting out its dead time */
     if (since(now, d->status_due_us) >= 0) {
         send_status(d);
         d->status_due_us += ED_STATUS_PERIOD_US;
