@@ -78,7 +78,8 @@ def test_firmware_lockstep_gives_the_emulators_episodes_exactly(
         assert f["sensor_sent_by_device"] == f["sensor_received_by_host"] == STEPS, device
         assert f["lost_exchanges"] == 0 and f["sensor_lost"] == 0, device
         assert f["sensor_corrupt_detected"] == 0 and f["commands_bad_at_device"] == 0, device
-        assert f["commands_received_by_device"] == STEPS + 1, device  # and the exit STOP
+        # The answers, the STOP that arms the device and the exit STOP.
+        assert f["commands_received_by_device"] == STEPS + 2, device
         emu = json.loads((out / "emulator_summary.json").read_text())
         runs[device] = (emu["episodes"], _cycles(out))
     (fw_episodes, fw_cycles), (emu_episodes, emu_cycles) = runs.values()

@@ -29,23 +29,39 @@ from echodrive.firmware_bridge.wire import LinkKind
 
 __all__ = [
     "ABSENT_MM",
+    "LONG_NO_ECHO_MM",
     "NO_ECHO_MM",
+    "STATUS_FIELDS",
+    "STUCK_HIGH_MM",
+    "UNPLUGGED_MM",
     "Command",
     "DeviceFrame",
     "FilHarness",
     "HarnessError",
     "Lost",
     "Motion",
+    "Overrun",
     "Period",
     "Presence",
+    "Probe",
     "Quiesced",
     "Rejected",
     "Reset",
+    "TornWrite",
     "Trigger",
 ]
 
-NO_ECHO_MM = 0xFFFF  # world range: the ping gets no echo (the module's 38 ms pulse)
-ABSENT_MM = 0xFFFE  # world range: no module answers (no echo pulse at all)
+# World ranges beyond the valid mm (FIL_RANGE_* in firmware/fil/fil.h).
+NO_ECHO_MM = 0xFFFF  # the ping gets no echo (the module's 38 ms pulse)
+ABSENT_MM = 0xFFFE  # the module misses the trigger: no echo pulse at all
+UNPLUGGED_MM = 0xFFFD  # nothing on the line: it reads the pull-up, or floats
+STUCK_HIGH_MM = 0xFFFC  # the module holds its line high
+LONG_NO_ECHO_MM = 0xFFFB  # a clone's no-echo pulse of 130 ms
+#: The DEVICE_STATUS fields an ``F`` record carries, in its order.
+STATUS_FIELDS = (
+    "watchdog", "fault_flags", "crc_errors", "framing_errors", "commands_received",
+    "reset_cause", "max_held_sweeps", "unknown_motions",
+)  # fmt: skip
 STARTUP_TIMEOUT_S = 30.0  # [s] harness start to announcement (the AVR boots in ~0.2 ms)
 RECORD_TIMEOUT_S = 60.0  # [s] wall clock for one awaited record, generous for a loaded machine
 
@@ -95,8 +111,7 @@ class Reset:
 class DeviceFrame:
     """``F``: a frame the firmware sent; ``heard`` if a host got all of it.
 
-    DEVICE_STATUS frames (type 4) carry ``status`` = (watchdog, fault_flags,
-    crc_errors, framing_errors, commands_received).
+    DEVICE_STATUS frames (type 4) carry ``status``, the values of :data:`STATUS_FIELDS`.
     """
 
     t_us: int
@@ -150,6 +165,36 @@ class Quiesced:
     t_us: int
 
 
+@dataclass(frozen=True)
+class TornWrite:
+    """``W``: a 16-bit Timer1 write committed another high byte than the one written.
+
+    ``reg`` is 0 TCNT1, 1 ICR1, 2 OCR1A, 3 OCR1B: an interrupt read TCNT1
+    between the two byte stores and overwrote the shared TEMP byte.
+    """
+
+    t_us: int
+    reg: int
+    written: int
+    committed: int
+
+
+@dataclass(frozen=True)
+class Probe:
+    """``K``: the race probe fired, an echo edge at the high-byte store of ``reg``."""
+
+    t_us: int
+    reg: int
+
+
+@dataclass(frozen=True)
+class Overrun:
+    """``O``: with ``--uart line``, a host byte found the AVR's receive buffer full."""
+
+    t_us: int
+    total: int  # bytes lost so far
+
+
 Record = (
     Period
     | Motion
@@ -161,6 +206,9 @@ Record = (
     | Presence
     | Lost
     | Quiesced
+    | TornWrite
+    | Probe
+    | Overrun
 )
 
 
@@ -189,6 +237,12 @@ def parse_record(line: str) -> Record:
             return Lost(n[0], n[1])
         if kind == "Q":
             return Quiesced(n[0])
+        if kind == "W":
+            return TornWrite(n[0], n[1], n[2], n[3])
+        if kind == "K":
+            return Probe(n[0], n[1])
+        if kind == "O":
+            return Overrun(n[0], n[1])
     except (IndexError, ValueError):
         pass
     raise HarnessError(f"fil_harness wrote {line!r}, which is not a record")
@@ -212,14 +266,17 @@ class FilHarness:
         reply_timeout_ms: Lockstep: how long the AVR waits, frozen, for the
             host's answer to each sensor frame [ms, wall clock].
         pace: Free mode: AVR time per wall time (1 = real time, 0 = flat out).
+        uart: ``flow`` (the host's bytes wait until the AVR's UART has room) or
+            ``line`` (they enter at the baud rate; an overrun loses them).
         link: A symlink to create for the pty (the announced path then).
     """
 
     def __init__(self, harness: Path, elf: Path, *, mode: str = "lockstep",
-                 reply_timeout_ms: int = 200, pace: float = 0.0,
+                 reply_timeout_ms: int = 200, pace: float = 0.0, uart: str = "flow",
                  link: str | None = None) -> None:  # fmt: skip
         cmd = [str(harness), "--mode", mode, "--reply-timeout-ms", str(reply_timeout_ms),
-               "--pace", str(pace)] + (["--link", link] if link else []) + [str(elf)]  # fmt: skip
+               "--pace", str(pace), "--uart", uart]  # fmt: skip
+        cmd += (["--link", link] if link else []) + [str(elf)]
         self._log = tempfile.TemporaryFile()  # noqa: SIM115 (its stderr; closed in close())
         self._proc = subprocess.Popen(
             cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log
@@ -318,6 +375,10 @@ class FilHarness:
     def set_world(self, ranges_mm: Sequence[int]) -> None:
         """Free mode: the ranges from now on (applied when the harness reads them)."""
         self._write(f"R {' '.join(str(int(r)) for r in ranges_mm)}\n")
+
+    def arm_race_probe(self, sensor: int) -> None:
+        """``K``: an echo edge of ``sensor`` at the firmware's next OCR1A/OCR1B high-byte store."""
+        self._write(f"K {int(sensor)}\n")
 
     def quiesce(self, timeout_ms: int, host: Host | None = None) -> Quiesced:
         """``Q``: wait for the host to close the port, take in its last bytes; the ``Q`` record."""

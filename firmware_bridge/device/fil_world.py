@@ -25,10 +25,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from echodrive.firmware_bridge.codec.serial_codec import frame_bytes
 from echodrive.firmware_bridge.device.config import EmulatorConfig, Mode
 from echodrive.firmware_bridge.device.fil import (
     ABSENT_MM,
     NO_ECHO_MM,
+    STATUS_FIELDS,
     Command,
     DeviceFrame,
     FilHarness,
@@ -45,20 +47,24 @@ from echodrive.firmware_bridge.device.report import episodes_block
 from echodrive.firmware_bridge.device.world import DeviceWorld
 from echodrive.firmware_bridge.fields import NO_ECHO_BIT
 from echodrive.firmware_bridge.messages import MsgType, WatchdogState
+from echodrive.firmware_bridge.wire import DEFAULT_BAUD, UART_BITS_PER_BYTE
 from echodrive.layout import Action
 
 __all__ = ["FirmwareDevice", "world_ranges"]
 
 log = logging.getLogger(__name__)
 
-UART_BAUD = 117_647  # [bit/s] the firmware's 115200 setting: UBRR 16 with U2X at 16 MHz
-COMMAND_WIRE_US = 13 * 10 * 1_000_000 / UART_BAUD  # [us] a MOTOR_COMMAND on the line
-STATUS_WIRE_US = 20 * 10 * 1_000_000 / UART_BAUD  # [us] a DEVICE_STATUS on the line
+#: [bit/s] the firmware's default build, exact at 16 MHz (UBRR 7 with U2X)
+UART_BAUD = DEFAULT_BAUD
+_US_PER_BYTE = UART_BITS_PER_BYTE * 1_000_000 / UART_BAUD  # [us]
+COMMAND_WIRE_US = frame_bytes(MsgType.MOTOR_COMMAND) * _US_PER_BYTE  # [us] a MOTOR_COMMAND
+STATUS_WIRE_US = frame_bytes(MsgType.DEVICE_STATUS) * _US_PER_BYTE  # [us] a DEVICE_STATUS
 HOST_POLL_MS = 200  # [ms] waiting for a host, the stop request is looked at this often
 LEAVE_TIMEOUT_MS = 1_000  # [ms] budget spent: a host still there this long is not done
-#: ``enum ed_reject`` (firmware/src/codec.h) -> the counter names serial and CAN
-#: share (``codec/counters.py``): framing 2, CRC 3, the rest "other".
-_REJECT_NAMES = {2: "framing_errors", 3: "crc_errors"}
+#: ``enum ed_reject`` (firmware/src/codec.h) -> the counters serial and CAN share
+#: (``codec/counters.py``): framing 2, CRC 3, the rest "other", unknown motions (8) also
+#: under their own name.
+_REJECT_NAMES = {2: ("framing_errors",), 3: ("crc_errors",), 8: ("other_errors", "unknown_motions")}
 
 
 def world_ranges(obs: np.ndarray) -> list[int]:
@@ -93,6 +99,7 @@ class _Counts:
     world_steps: int = 0
     avr_resets: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
+    frames_rejected: int = 0
 
 
 class FirmwareDevice:
@@ -196,8 +203,9 @@ class FirmwareDevice:
                 elif record.type == MsgType.HEARTBEAT:
                     self.counts.heartbeats_received += 1
             elif kind is Rejected:
-                name = _REJECT_NAMES.get(record.reason, "other_errors")
-                self.counts.rejected[name] = self.counts.rejected.get(name, 0) + 1
+                self.counts.frames_rejected += 1
+                for name in _REJECT_NAMES.get(record.reason, ("other_errors",)):
+                    self.counts.rejected[name] = self.counts.rejected.get(name, 0) + 1
             elif kind is Lost:
                 self.counts.lost_exchanges += 1
             elif kind is Reset:
@@ -246,9 +254,7 @@ class FirmwareDevice:
         """The run as JSON, with the keys of the emulator's summary that ``echodrive hil`` reads."""
         episodes = self.world.episodes
         c = self.counts
-        rejected = sum(c.rejected.values())
-        status = dict(zip(("watchdog", "fault_flags", "crc_errors", "framing_errors",
-                           "commands_received"), self._status, strict=True)) if self._status else None  # fmt: skip
+        status = dict(zip(STATUS_FIELDS, self._status, strict=True)) if self._status else None
         return {
             "announcement": self.announcement,
             "device": "firmware",
@@ -269,7 +275,7 @@ class FirmwareDevice:
                 "avr_resets": c.avr_resets,
                 "served_past_budget": self.served_past_budget,
             },
-            "rx_errors": {**c.rejected, "frames_rejected": rejected},
+            "rx_errors": {**c.rejected, "frames_rejected": c.frames_rejected},
             "faults_injected": {},
             "watchdog": {
                 "trips": self.trips(),

@@ -19,10 +19,17 @@
 #define FIL_CYCLES_PER_US (F_CPU / 1000000UL)
 /* One control period of the simulator, 0.1 s, in AVR cycles (1,600,000). */
 #define FIL_PERIOD_CYCLES (F_CPU / 10UL)
-/* World range values beyond the valid mm: the sensor gets no echo (its
- * 38 ms timeout pulse), or no sensor answers at all (no echo pulse). */
+/* World range values beyond the valid mm (docs/firmware.md, "Firmware in
+ * the loop"): the ping gets no echo (the module's 38 ms timeout pulse); the
+ * module misses the trigger (no pulse: a dead module if it lasts); nothing
+ * is on the line (it floats, or reads the AVR's pull-up); the module holds
+ * its line high; a clone's no-echo pulse of over 100 ms. */
 #define FIL_RANGE_NO_ECHO 0xFFFFu
 #define FIL_RANGE_ABSENT 0xFFFEu
+#define FIL_RANGE_UNPLUGGED 0xFFFDu
+#define FIL_RANGE_STUCK_HIGH 0xFFFCu
+#define FIL_RANGE_LONG_NO_ECHO 0xFFFBu
+#define FIL_LONG_NO_ECHO_US 130000u /* [us] */
 /* A host that just opened the pty hears the device this long later, wall
  * clock: pyserial flushes its input right after opening, which would eat
  * bytes written in between (the emulator waits as long, HOST_SETTLE_S). */
@@ -35,6 +42,8 @@ struct fil_sonar {
     avr_cycle_count_t trig_rise[ED_SLOTS];
     uint8_t busy;              /* bit i: an echo pulse of sensor i is scheduled or high */
     uint8_t trig_high;         /* bit s: slot s's trigger line is high */
+    uint8_t driven[3];         /* per port B, C, D: echo lines a module drives */
+    uint8_t level[3];          /* ... and the levels they drive */
     uint32_t pings;            /* accepted trigger pulses */
     uint32_t short_triggers;   /* trigger pulses under 10 us, ignored as a module would */
 };
@@ -62,6 +71,12 @@ struct fil_link {
     size_t rxq_head, rxq_len;
     uint8_t txq[8192];   /* AVR -> host, not yet written to the pty */
     size_t txq_len;
+    /* --uart line: the host's bytes enter at the baud rate whether or not the
+     * AVR read the ones before, into its 2-byte receive buffer; overruns lose them. */
+    int line_rate;
+    int pumping;         /* the byte clock is running */
+    void *uart;          /* simavr's avr_uart_t of UART0 */
+    uint32_t overrun_bytes;
     /* The AVR's frame being sent, watched to report it (F records). */
     uint8_t frame[ED_MAX_ENCODED_BYTES];
     uint8_t frame_len, frame_over, frame_heard;
@@ -72,27 +87,47 @@ struct fil_link {
     int answered; /* lockstep: a MOTOR_COMMAND answering the last sensor frame was read */
 };
 
+/* Timer1's 16-bit registers through the AVR's one TEMP byte (fil_timer1.c). */
+struct fil_timer16 {
+    uint8_t temp;            /* the shared high byte */
+    uint8_t written_high[4]; /* what the firmware stored in each register's high byte */
+    int probe_sensor;        /* >= 0: an echo edge of this sensor at the next OCR1x high store */
+    uint32_t torn;           /* writes committed with a TEMP another access overwrote */
+};
+
 struct fil {
     avr_t *avr;
     struct fil_sonar sonar;
     struct fil_meter meter[2]; /* 0 left, 1 right */
     struct fil_link link;
+    struct fil_timer16 timer16;
     avr_cycle_count_t period_end;
     int period_done;
     uint32_t resets;
     double printed[2]; /* last M record */
 };
 
-/* fil_parts.c */
+/* fil_parts.c: the motor meter */
 void fil_parts_attach(struct fil *f);
 void fil_parts_reset(struct fil *f);
 void fil_meter_period(struct fil *f, avr_cycle_count_t now, double now_permille[2],
                       double mean_permille[2]);
 
+/* fil_sonar.c: the HC-SR04s and their echo lines */
+void fil_sonar_attach(struct fil *f);
+void fil_sonar_reset(struct fil *f);
+/* The world's seven ranges [mm or FIL_RANGE_*] from now on. */
+void fil_sonar_set(struct fil *f, const uint16_t range_mm[ED_NUM_SENSORS]);
+/* A module drives its line to level now (or nothing is on it: see the file). */
+void fil_sonar_line(struct fil *f, uint8_t sensor, uint8_t level);
+
+/* fil_timer1.c: Timer1 as the datasheet has it (mode 14, the TEMP byte) */
+void fil_timer1_attach(struct fil *f);
+
 /* fil_link.c */
 long fil_now_ms(void);
 int fil_link_open(struct fil *f, const char *symlink_path);
-void fil_link_attach(struct fil *f);
+void fil_link_attach(struct fil *f, int line_rate);
 void fil_link_reset(struct fil *f);
 /* Read what the host sent (queued for the UART); updates presence.
  * Returns 1 once a MOTOR_COMMAND answering the last SENSOR_RANGES frame

@@ -22,8 +22,10 @@
 #include <unistd.h>
 
 #include <avr_uart.h>
+#include <sim_cycle_timers.h>
 #include <sim_io.h>
 #include <sim_irq.h>
+#include <sim_regbit.h>
 
 #include "fil.h"
 
@@ -49,9 +51,53 @@ static void uart_out(avr_irq_t *irq, uint32_t value, void *param)
     fil_wire_from_avr(f, b);
 }
 
+/* --uart line: the ATmega328P keeps two received bytes in UDR0's buffer and a
+ * third in its shift register (datasheet "Receiving Frames"); simavr keeps
+ * up to 64 and delivers one per byte time, so a byte that finds three there
+ * is lost, and DOR0 tells the firmware so. */
+#define LINE_RX_HELD_BYTES 3u
+
+static unsigned held_bytes(const avr_uart_t *uart)
+{
+    const uart_fifo_t *q = &uart->input;
+    return (unsigned)((q->write + uart_fifo_fifo_size) - q->read) & (uart_fifo_fifo_size - 1u);
+}
+
+static avr_cycle_count_t line_byte(avr_t *avr, avr_cycle_count_t when, void *param)
+{
+    struct fil *f = param;
+    struct fil_link *l = &f->link;
+    avr_uart_t *uart = l->uart;
+    if (!l->rxq_len) {
+        l->pumping = 0;
+        return 0;
+    }
+    uint8_t b = l->rxq[l->rxq_head++];
+    if (--l->rxq_len == 0)
+        l->rxq_head = 0;
+    if (held_bytes(uart) >= LINE_RX_HELD_BYTES) {
+        avr_regbit_setto(avr, uart->dor, 1);
+        l->overrun_bytes++;
+        printf("O %llu %lu\n", (unsigned long long)(when / FIL_CYCLES_PER_US),
+               (unsigned long)l->overrun_bytes);
+    } else {
+        fil_wire_to_avr(f, b);
+        avr_raise_irq(l->uart_in, b);
+    }
+    return when + uart->cycles_per_byte;
+}
+
 void fil_link_push(struct fil *f)
 {
     struct fil_link *l = &f->link;
+    if (l->line_rate) { /* the byte clock delivers them, flow control or not */
+        if (l->rxq_len && !l->pumping && l->xon) {
+            l->pumping = 1;
+            avr_cycle_timer_register(f->avr, ((avr_uart_t *)l->uart)->cycles_per_byte, line_byte,
+                                     f);
+        }
+        return;
+    }
     while (l->xon && l->rxq_len) {
         uint8_t b = l->rxq[l->rxq_head++];
         l->rxq_len--;
@@ -112,10 +158,21 @@ int fil_link_open(struct fil *f, const char *symlink_path)
     return 0;
 }
 
-void fil_link_attach(struct fil *f)
+/* simavr's UART0 (the io module is the uart's first member). */
+static avr_uart_t *uart0(avr_t *avr)
+{
+    for (avr_io_t *io = avr->io_port; io; io = io->next)
+        if (io->kind && !strcmp(io->kind, "uart") && ((avr_uart_t *)io)->name == '0')
+            return (avr_uart_t *)io;
+    return NULL;
+}
+
+void fil_link_attach(struct fil *f, int line_rate)
 {
     struct fil_link *l = &f->link;
     uint32_t flags = 0;
+    l->uart = uart0(f->avr);
+    l->line_rate = line_rate && l->uart;
     /* No console echo of the UART, no wall-clock sleeps when it is polled. */
     avr_ioctl(f->avr, AVR_IOCTL_UART_GET_FLAGS('0'), &flags);
     flags &= ~(uint32_t)(AVR_UART_FLAG_STDIO | AVR_UART_FLAG_POLL_SLEEP);
@@ -143,6 +200,7 @@ void fil_link_reset(struct fil *f)
     l->rxq_len = l->rxq_head = 0;
     l->frame_len = l->frame_over = 0;
     l->xon = 0;
+    l->pumping = 0; /* the reset cleared its cycle timer */
     ed_decoder_reset(&l->host_rx);
 }
 

@@ -2,13 +2,15 @@
  * fil_harness: run the echodrive firmware on simavr with its world in the loop.
  *
  *   fil_harness [--mode lockstep|free] [--reply-timeout-ms MS] [--pace X]
- *               [--link PATH] FIRMWARE.elf
+ *               [--uart flow|line] [--link PATH] FIRMWARE.elf
  *
  * stdout: the announcement "serial PATH" once the firmware runs, then world
  * records (D per control period, M on motor changes, T per trigger, B on
- * AVR resets, and what crosses the UART: fil_wire.c); stdin: R records with
- * the seven ranges, W (wait for a host) and Q (wait for it to leave). Logs
- * go to stderr. The records are in docs/firmware.md, "Firmware in the loop".
+ * AVR resets, W/K from the 16-bit register model: fil_timer1.c, what
+ * crosses the UART: fil_wire.c, O per byte an overrun lost: fil_link.c);
+ * stdin: R records with the seven ranges, W (wait for a host), Q (wait for
+ * it to leave) and K (the race probe). Logs go to stderr. The records are in
+ * docs/firmware.md, "Firmware in the loop".
  */
 #define _GNU_SOURCE
 #include <errno.h>
@@ -29,8 +31,11 @@
 
 #include "fil.h"
 
-#define UCSR0B_ADDR 0xC1 /* ATmega328P "Register Summary" */
+#define UCSR0A_ADDR 0xC0 /* ATmega328P "Register Summary" */
+#define UCSR0B_ADDR 0xC1
+#define UBRR0L_ADDR 0xC4 /* UBRR0H above it */
 #define RXEN0_BIT 4
+#define U2X0_BIT 1
 #define BOOT_LIMIT_CYCLES (F_CPU / 10UL) /* the firmware must enable its UART within 0.1 s */
 #define FREE_CHUNK_CYCLES (F_CPU / 1000UL) /* free mode looks at its fds every 1 ms of AVR time */
 
@@ -80,6 +85,7 @@ static void on_reset(avr_t *avr)
     F.resets++;
     printf("B %llu\n", (unsigned long long)(avr->cycle / FIL_CYCLES_PER_US));
     fil_parts_reset(&F);
+    fil_sonar_reset(&F);
     fil_link_reset(&F);
     if (avr->cycle < F.period_end)
         arm_period(&F);
@@ -87,9 +93,9 @@ static void on_reset(avr_t *avr)
         F.period_done = 1;
 }
 
-/* One world record: R (ranges, with the period's reply timeout), W or Q. */
+/* One world record: R (ranges, with the period's reply timeout), W, Q or K. */
 struct record {
-    char kind; /* 'R', 'W', 'Q' */
+    char kind; /* 'R', 'W', 'Q', 'K' */
     int timeout_ms;
 };
 
@@ -102,12 +108,19 @@ static struct record parse_world(const char *text, int reply_timeout_ms)
             r.timeout_ms = (int)v[0];
             return r;
         }
+    } else if (r.kind == 'K') { /* K sensor: the race probe, fil_timer1.c */
+        if (sscanf(text + 1, "%lu", &v[0]) == 1 && v[0] < ED_NUM_SENSORS) {
+            F.timer16.probe_sensor = (int)v[0];
+            return r;
+        }
     } else if (r.kind == 'R') {
         int n = sscanf(text, "R %lu %lu %lu %lu %lu %lu %lu %lu", &v[0], &v[1], &v[2], &v[3],
                        &v[4], &v[5], &v[6], &v[7]);
         if (n >= 7) {
+            uint16_t ranges[ED_NUM_SENSORS];
             for (int i = 0; i < 7; i++)
-                F.sonar.range_mm[i] = v[i] > 0xFFFFu ? 0xFFFFu : (uint16_t)v[i];
+                ranges[i] = v[i] > 0xFFFFu ? 0xFFFFu : (uint16_t)v[i];
+            fil_sonar_set(&F, ranges);
             if (n == 8)
                 r.timeout_ms = (int)v[7];
             return r;
@@ -279,24 +292,10 @@ static void serve_free(double pace)
     }
 }
 
-/* simavr 1.6 declares the ATmega328P's Timer1 mode 14 as phase-correct PWM
- * (later versions fix this; the datasheet's mode 14 is fast PWM with TOP =
- * ICR1), and in that mode it never applies a new OCR1A/OCR1B: the outputs
- * would keep the duty of the first configuration. Declare it as the
- * datasheet does before the firmware runs. */
-static void fix_timer1_mode14(avr_t *avr)
-{
-    for (avr_io_t *io = avr->io_port; io; io = io->next) {
-        avr_timer_t *t = (avr_timer_t *)io; /* the io module is the timer's first member */
-        if (io->kind && !strcmp(io->kind, "timer") && t->name == '1')
-            t->wgm_op[14] = (avr_timer_wgm_t)AVR_TIMER_WGM_ICFASTPWM();
-    }
-}
-
 static void usage(void)
 {
     fprintf(stderr, "usage: fil_harness [--mode lockstep|free] [--reply-timeout-ms MS] "
-                    "[--pace X] [--link PATH] FIRMWARE.elf\n");
+                    "[--pace X] [--uart flow|line] [--link PATH] FIRMWARE.elf\n");
     exit(2);
 }
 
@@ -305,6 +304,7 @@ int main(int argc, char **argv)
     enum mode mode = LOCKSTEP;
     int reply_timeout_ms = 200;
     double pace = 0.0;
+    int line_rate = 0;
     const char *link = NULL, *elf = NULL;
     for (int i = 1; i < argc; i++) {
         if (!strcmp(argv[i], "--mode") && i + 1 < argc) {
@@ -317,6 +317,12 @@ int main(int argc, char **argv)
             reply_timeout_ms = atoi(argv[++i]);
         } else if (!strcmp(argv[i], "--pace") && i + 1 < argc) {
             pace = atof(argv[++i]);
+        } else if (!strcmp(argv[i], "--uart") && i + 1 < argc) {
+            i++;
+            if (!strcmp(argv[i], "line"))
+                line_rate = 1;
+            else if (strcmp(argv[i], "flow"))
+                usage();
         } else if (!strcmp(argv[i], "--link") && i + 1 < argc) {
             link = argv[++i];
         } else if (argv[i][0] != '-' && !elf) {
@@ -347,7 +353,6 @@ int main(int argc, char **argv)
         fprintf(stderr, "fil: simavr has no %s\n", fw.mmcu);
         return 2;
     }
-    fix_timer1_mode14(F.avr);
     avr_load_firmware(F.avr, &fw);
     F.avr->log = LOG_WARNING;
     F.avr->sleep = no_wall_clock_sleep;
@@ -362,7 +367,9 @@ int main(int argc, char **argv)
         return 2;
     }
     fil_parts_attach(&F);
-    fil_link_attach(&F);
+    fil_sonar_attach(&F);
+    fil_timer1_attach(&F);
+    fil_link_attach(&F, line_rate);
     F.period_end = FIL_PERIOD_CYCLES;
     arm_period(&F);
 
@@ -374,6 +381,10 @@ int main(int argc, char **argv)
             return 3;
         }
     }
+    unsigned ubrr = F.avr->data[UBRR0L_ADDR] | (F.avr->data[UBRR0L_ADDR + 1] & 0x0F) << 8;
+    unsigned u2x = (F.avr->data[UCSR0A_ADDR] >> U2X0_BIT) & 1u;
+    fprintf(stderr, "fil: UART0 at %lu bit/s (UBRR0 %u, U2X0 %u)\n",
+            (unsigned long)(F_CPU / ((u2x ? 8UL : 16UL) * (ubrr + 1u))), ubrr, u2x);
     printf("serial %s\n", F.link.path);
     fflush(stdout);
 
@@ -383,8 +394,11 @@ int main(int argc, char **argv)
         serve_free(pace);
     fflush(stdout);
     fil_link_close(&F);
-    fprintf(stderr, "fil: %llu cycles, %lu pings, %lu short triggers, %lu resets\n",
+    fprintf(stderr,
+            "fil: %llu cycles, %lu pings, %lu short triggers, %lu resets, %lu torn 16-bit "
+            "writes, %lu bytes lost to overruns\n",
             (unsigned long long)F.avr->cycle, (unsigned long)F.sonar.pings,
-            (unsigned long)F.sonar.short_triggers, (unsigned long)F.resets);
+            (unsigned long)F.sonar.short_triggers, (unsigned long)F.resets,
+            (unsigned long)F.timer16.torn, (unsigned long)F.link.overrun_bytes);
     return 0;
 }

@@ -1,7 +1,7 @@
 /*
- * The harness's simulated parts: seven HC-SR04s on the firmware's trigger
- * and echo pins, and a meter on each motor channel's PWM and DIR pins.
- * Pins come from board_config.h, the firing slots from device.h.
+ * The harness's motor meter: duty and direction of each motor channel read
+ * back from its PWM and DIR pins (board_config.h). The HC-SR04s are in
+ * fil_sonar.c.
  */
 #include <stdio.h>
 
@@ -14,15 +14,6 @@
 #include "device.h"
 #include "fil.h"
 
-/* HC-SR04 (datasheet): after the trigger the module sends an 8-cycle 40 kHz
- * burst and then raises the echo line, about 0.5 ms after the trigger's
- * falling edge on common modules; with no echo it drops the line after
- * about 38 ms. */
-#define ECHO_DELAY_US 500u
-#define NO_ECHO_PULSE_US 38000u
-/* Trigger pulses are accepted from 9.5 us: the firmware's 10 us pulse,
- * less what the cycle counts of the pin writes may shave off. */
-#define MIN_TRIGGER_CYCLES (ED_TRIG_PULSE_US * FIL_CYCLES_PER_US - FIL_CYCLES_PER_US / 2)
 /* Timer1's TCCR1A and its output-connect bits (ATmega328P "Register
  * Summary"): while COM1x1 is set the timer drives the PWM pin. */
 #define TCCR1A_ADDR 0x80
@@ -33,94 +24,18 @@
  * of a 16,000-cycle PWM period). */
 #define REPORT_STEP_PERMILLE 1.0
 
-struct echo_pulse {
-    struct fil *f;
-    uint8_t sensor, high;
-    avr_cycle_count_t width; /* [cycles] */
-};
-
 struct pin_hook {
     struct fil *f;
     uint8_t index;
 };
 
-static struct echo_pulse pulses[ED_NUM_SENSORS];
-static struct pin_hook trig_hooks[ED_SLOTS], pwm_hooks[2], dir_hooks[2];
+static struct pin_hook pwm_hooks[2], dir_hooks[2];
 static const uint8_t com_mask[2] = {COM1A1_MASK, COM1B1_MASK};
-static const uint8_t slot_sensors[ED_SLOTS] = ED_SLOT_SENSORS;
 
 static avr_irq_t *pin_irq(avr_t *avr, int pin)
 {
     return avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(ED_PIN_PORT_LETTER(pin)), ED_PIN_BIT(pin));
 }
-
-/* Echo pulse width for a range [mm] as the sensor model has it: whole
- * centimetres at 58 us each, placed mid-centimetre so that the firmware's
- * timing jitter of a few us cannot move it to a neighbour. */
-static avr_cycle_count_t echo_width(uint16_t mm)
-{
-    uint32_t us = NO_ECHO_PULSE_US;
-    if (mm != FIL_RANGE_NO_ECHO) {
-        us = (uint32_t)(mm / 10u) * ED_US_PER_CM + ED_US_PER_CM / 2u;
-        if (us > NO_ECHO_PULSE_US)
-            us = NO_ECHO_PULSE_US;
-    }
-    return (avr_cycle_count_t)us * FIL_CYCLES_PER_US;
-}
-
-static avr_cycle_count_t echo_edge(avr_t *avr, avr_cycle_count_t when, void *param)
-{
-    struct echo_pulse *p = param;
-    struct fil_sonar *s = &p->f->sonar;
-    (void)avr;
-    if (!p->high) {
-        p->high = 1;
-        avr_raise_irq(s->echo[p->sensor], 1);
-        return when + p->width;
-    }
-    p->high = 0;
-    avr_raise_irq(s->echo[p->sensor], 0);
-    s->busy &= (uint8_t)~(1u << p->sensor);
-    return 0;
-}
-
-static void trigger_changed(avr_irq_t *irq, uint32_t value, void *param)
-{
-    struct pin_hook *h = param;
-    struct fil *f = h->f;
-    struct fil_sonar *s = &f->sonar;
-    avr_cycle_count_t now = f->avr->cycle;
-    uint8_t bit = (uint8_t)(1u << h->index);
-    (void)irq;
-    if (value & 1) {
-        s->trig_rise[h->index] = now;
-        s->trig_high |= bit;
-        return;
-    }
-    if (!(s->trig_high & bit))
-        return; /* the pin's first write at boot, not the end of a pulse */
-    s->trig_high &= (uint8_t)~bit;
-    if (now - s->trig_rise[h->index] < MIN_TRIGGER_CYCLES) {
-        s->short_triggers++;
-        return;
-    }
-    printf("T %llu %u\n", (unsigned long long)(now / FIL_CYCLES_PER_US), (unsigned)h->index);
-    for (uint8_t i = 0; i < ED_NUM_SENSORS; i++) {
-        bit = (uint8_t)(1u << i);
-        if (!(slot_sensors[h->index] & bit) || (s->busy & bit))
-            continue; /* not in this slot, or still busy: a module ignores the trigger */
-        s->pings++;
-        if (s->range_mm[i] == FIL_RANGE_ABSENT)
-            continue; /* no module: the echo line stays low */
-        pulses[i].high = 0;
-        pulses[i].width = echo_width(s->range_mm[i]);
-        s->busy |= bit;
-        avr_cycle_timer_register(f->avr, (avr_cycle_count_t)ECHO_DELAY_US * FIL_CYCLES_PER_US,
-                                 echo_edge, &pulses[i]);
-    }
-}
-
-/* -- motor meter -------------------------------------------------------------------- */
 
 static double signed_duty(const struct fil_meter *m)
 {
@@ -218,7 +133,10 @@ static void pwm_timer_changed(avr_irq_t *irq, uint32_t value, void *param)
 
 /* When the firmware disconnects a PWM output (TCCR1A's COM1x1 cleared), the
  * pin takes its PORT bit at once, as the datasheet says. simavr raises the
- * pin only when PORT itself changes, so the meter reads the level here. */
+ * pin only when PORT itself changes, so the meter reads the level here. Its
+ * pin IRQ is filtered and may hold the timer's last level, which would hide
+ * the firmware's next PORT write of the other one: so the pin is raised to
+ * its PORT bit too. */
 static uint8_t tccr1a_shadow;
 static void tccr1a_written(struct avr_t *avr, avr_io_addr_t addr, uint8_t v, void *param)
 {
@@ -229,7 +147,9 @@ static void tccr1a_written(struct avr_t *avr, avr_io_addr_t addr, uint8_t v, voi
         int pin = pwm_pins[ch];
         if ((tccr1a_shadow & com_mask[ch]) && !(v & com_mask[ch])) {
             uint8_t port = avr->data[0x25 + 3 * ED_PIN_PORT(pin)]; /* PORTx, "Register Summary" */
-            pwm_edge(&pwm_hooks[ch], (port >> ED_PIN_BIT(pin)) & 1u);
+            uint8_t level = (port >> ED_PIN_BIT(pin)) & 1u;
+            pwm_edge(&pwm_hooks[ch], level);
+            avr_raise_irq(pin_irq(avr, pin), level);
         }
     }
     tccr1a_shadow = v;
@@ -273,20 +193,9 @@ void fil_meter_period(struct fil *f, avr_cycle_count_t now, double now_permille[
 
 void fil_parts_attach(struct fil *f)
 {
-    static const int trig_pins[ED_SLOTS] = ED_TRIG_PINS;
-    static const int echo_pins[ED_NUM_SENSORS] = ED_ECHO_PINS;
     static const int pwm_pins[2] = {ED_PIN_MOTOR_L_PWM, ED_PIN_MOTOR_R_PWM};
     static const int dir_pins[2] = {ED_PIN_MOTOR_L_DIR, ED_PIN_MOTOR_R_DIR};
     static const int timer_comp[2] = {AVR_TIMER_COMPA, AVR_TIMER_COMPB}; /* OC1A left, OC1B right */
-    for (uint8_t i = 0; i < ED_NUM_SENSORS; i++) {
-        f->sonar.echo[i] = pin_irq(f->avr, echo_pins[i]);
-        f->sonar.range_mm[i] = FIL_RANGE_NO_ECHO;
-        pulses[i] = (struct echo_pulse){.f = f, .sensor = i};
-    }
-    for (uint8_t s = 0; s < ED_SLOTS; s++) {
-        trig_hooks[s] = (struct pin_hook){f, s};
-        avr_irq_register_notify(pin_irq(f->avr, trig_pins[s]), trigger_changed, &trig_hooks[s]);
-    }
     for (uint8_t ch = 0; ch < 2; ch++) {
         pwm_hooks[ch] = (struct pin_hook){f, ch};
         dir_hooks[ch] = (struct pin_hook){f, ch};
@@ -300,19 +209,12 @@ void fil_parts_attach(struct fil *f)
     }
 }
 
-/* After an AVR reset: the modules' pulses in flight are gone with the
- * cycle timers, and the pins float; the board's pull-downs hold the motor
+/* After an AVR reset the pins float; the board's pull-downs hold the motor
  * lines low. */
 void fil_parts_reset(struct fil *f)
 {
     static const int pwm_pins[2] = {ED_PIN_MOTOR_L_PWM, ED_PIN_MOTOR_R_PWM};
     static const int dir_pins[2] = {ED_PIN_MOTOR_L_DIR, ED_PIN_MOTOR_R_DIR};
-    for (uint8_t i = 0; i < ED_NUM_SENSORS; i++) {
-        pulses[i].high = 0;
-        avr_raise_irq(f->sonar.echo[i], 0);
-    }
-    f->sonar.busy = 0;
-    f->sonar.trig_high = 0;
     tccr1a_shadow = 0; /* the reset cleared TCCR1A */
     for (uint8_t ch = 0; ch < 2; ch++) {
         avr_raise_irq(pin_irq(f->avr, pwm_pins[ch]), 0);

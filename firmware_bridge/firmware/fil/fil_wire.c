@@ -1,7 +1,8 @@
 /*
  * What crosses the AVR's UART, reported to the world as records:
  *
- *   F t_us type seq heard [watchdog fault_flags crc_errors framing_errors commands]
+ *   F t_us type seq heard [watchdog fault_flags crc_errors framing_errors commands
+ *                          reset_cause max_held_sweeps unknown_motions]
  *       a frame the firmware sent (its delimiter left the UART); heard: 1 if
  *       a host got all of it; DEVICE_STATUS frames carry their fields
  *   C t_us type seq [action answers_seq left right | uptime_ms]
@@ -35,9 +36,10 @@ static void report_frame(struct fil *f)
     printf("F %llu %u %u %d", now_us(f), (unsigned)m.type, (unsigned)m.seq, heard);
     if (m.type == ED_DEVICE_STATUS) {
         const struct ed_device_status *s = &m.u.status;
-        printf(" %u %u %u %u %lu", (unsigned)s->watchdog, (unsigned)s->fault_flags,
+        printf(" %u %u %u %u %lu %u %u %u", (unsigned)s->watchdog, (unsigned)s->fault_flags,
                (unsigned)s->crc_errors, (unsigned)s->framing_errors,
-               (unsigned long)s->commands_received);
+               (unsigned long)s->commands_received, (unsigned)s->reset_cause,
+               (unsigned)s->max_held_sweeps, (unsigned)s->unknown_motions);
     }
     printf("\n");
     if (m.type == ED_SENSOR_RANGES && heard) {

@@ -28,12 +28,14 @@ from echodrive.firmware_bridge.device.fil import (
     DeviceFrame,
     FilHarness,
     Motion,
+    Overrun,
     Period,
     Reset,
     Trigger,
 )
 from echodrive.firmware_bridge.device.fil_build import FIRMWARE_DIR, ToolchainError, build
 from echodrive.firmware_bridge.messages import DeviceStatus, Heartbeat, MotorCommand, SensorFrame
+from echodrive.firmware_bridge.wire import DEFAULT_BAUD
 
 __all__ = [
     "ABSENT_MM",
@@ -48,6 +50,7 @@ __all__ = [
     "Heartbeat",
     "Motion",
     "MotorCommand",
+    "Overrun",
     "Period",
     "Policy",
     "Reset",
@@ -56,6 +59,7 @@ __all__ = [
     "built",
     "encode",
     "frame_from_body",
+    "mutant",
     "require",
 ]
 
@@ -75,6 +79,24 @@ def require(harness: bool = True) -> None:
 
 
 _built: dict[str, Path] = {}
+
+
+def mutant(name: str, path: str, old: str, new: str) -> Path:
+    """The firmware ELF built from its sources with ``old`` (found exactly once in
+    ``path``) replaced by ``new``: a deliberately broken build, to show that a test
+    catches what the real firmware fixes. Built once per test process."""
+    key = f"mutant-{name}"
+    if key not in _built:
+        require(harness=False)
+        built("firmware")  # the temporary root
+        src = _built["root"] / key / "src"
+        shutil.copytree(FIRMWARE_DIR, src, ignore=shutil.ignore_patterns("build*", "arduino"))
+        target = src / path
+        text = target.read_text()
+        assert text.count(old) == 1, f"{path} does not hold the text to change exactly once"
+        target.write_text(text.replace(old, new))
+        _built[key] = build(_built["root"] / key / "out", harness=False, firmware_dir=src).elf
+    return _built[key]
 
 
 def built(kind: str) -> Path:
@@ -129,7 +151,7 @@ class HostPort:
     """The car computer on the harness's pty: pyserial and the reference decoder."""
 
     def __init__(self, path: str, periods: Callable[[], int], received: list[Received]) -> None:
-        self.port = serial.Serial(path, 115200, timeout=0, exclusive=True)
+        self.port = serial.Serial(path, DEFAULT_BAUD, timeout=0, exclusive=True)
         self.decoder = FrameDecoder()
         self.reply: Reply | None = None
         self._periods = periods
@@ -154,10 +176,11 @@ class Bench:
     """The harness (its world channel) and, when opened, a host on its pty."""
 
     def __init__(
-        self, elf: Path | None = None, *, mode: str = "lockstep", pace: float = 0.0
-    ) -> None:
+        self, elf: Path | None = None, *, mode: str = "lockstep", pace: float = 0.0,
+        uart: str = "flow",
+    ) -> None:  # fmt: skip
         self.fil = FilHarness(built("harness"), elf or built("firmware"), mode=mode,
-                              reply_timeout_ms=REPLY_TIMEOUT_MS, pace=pace)  # fmt: skip
+                              reply_timeout_ms=REPLY_TIMEOUT_MS, pace=pace, uart=uart)  # fmt: skip
         self.host: HostPort | None = None
         self.received: list[Received] = []
 
@@ -171,13 +194,21 @@ class Bench:
     def messages(self, kind: type) -> list:
         return [r.message for r in self.received if type(r.message) is kind]
 
-    def open_host(self, wait: bool = True) -> None:
-        """Open the pty as the car computer opens its serial port; ``wait``: until it is heard."""
+    def open_host(self, wait: bool = True, arm: bool = True) -> None:
+        """Open the pty as the car computer opens its serial port and, as it does, ``arm``
+        the device with a STOP (it obeys no motion before one); ``wait``: until it is heard."""
         self.host = HostPort(self.fil.port, lambda: len(self.fil.periods), self.received)
+        if arm:
+            self.arm()
         if wait:
             assert self.fil.wait_for_host(HOST_WAIT_MS, self.host), (
                 "the harness never heard the host"
             )
+
+    def arm(self) -> None:
+        """A STOP, as the runtime's Link.arm sends it, answering frame 0. Its seq is 255,
+        so that it repeats no seq of the test's own :class:`Policy` (which counts from 0)."""
+        self.send(encode(MotorCommand(1, 0, 0, 0, seq=0xFF)))
 
     def close_host(self) -> None:
         if self.host is not None:

@@ -41,6 +41,26 @@ def test_make_flash_uploads_the_hex_with_avrdude() -> None:
     assert "-U flash:w:/tmp/echodrive-fw/echodrive.hex:i" in cmd
 
 
+def test_make_fuses_sets_brown_out_at_4_3_v_through_an_isp_programmer() -> None:
+    require(harness=False)
+    cmd = make("-n", "fuses")
+    assert "avrdude -p m328p -c usbasp -P usb -U efuse:w:0xFC:m" in cmd  # BODLEVEL 100
+    assert "-U lfuse" not in cmd and "-U hfuse" not in cmd  # clock and bootloader untouched
+    arduino_as_isp = make("-n", "fuses", "FUSE_PROGRAMMER=stk500v1", "FUSE_PORT=/dev/ttyACM3")
+    assert "-c stk500v1 -P /dev/ttyACM3" in arduino_as_isp
+
+
+def test_the_uart_rate_is_a_build_flag_and_an_inexact_one_does_not_build(tmp_path: Path) -> None:
+    """250,000 bit/s by default (UBRR 7 with U2X, exact at 16 MHz); BAUD=115200 builds
+    the slower rate (2.1 % off); a rate more than 2.5 % off is refused."""
+    require(harness=False)
+    make(f"BUILD={tmp_path / 'b115200'}", "BAUD=115200")
+    assert (tmp_path / "b115200" / "echodrive.hex").is_file()
+    done = subprocess.run(["make", "-C", str(FIRMWARE_DIR), f"BUILD={tmp_path / 'b300k'}",
+                           "BAUD=300000"], capture_output=True, text=True, check=False)  # fmt: skip
+    assert done.returncode != 0 and "more than 2.5 % off" in done.stderr
+
+
 def run(*cmd: str) -> None:
     done = subprocess.run(cmd, capture_output=True, text=True, check=False)
     assert done.returncode == 0, f"{' '.join(cmd)}:\n{done.stderr}"

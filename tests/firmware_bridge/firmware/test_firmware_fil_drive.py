@@ -1,5 +1,6 @@
 """A scripted lockstep drive of the firmware on simavr: the duties read back
-from the motor pins are the ones commanded, and runs repeat exactly."""
+from the motor pins are the ones commanded (a reversing channel at 0 for its
+dead time first), and runs repeat exactly."""
 
 from __future__ import annotations
 
@@ -36,19 +37,33 @@ def drive(fil: Bench) -> Policy:
     return policy
 
 
+def reverses(k: int, channel: int) -> bool:
+    """Whether command k turns the channel the other way from command k - 1."""
+    if k == 0:
+        return False
+    before, now = SCRIPT[k - 1][1 + channel], SCRIPT[k][1 + channel]
+    return before * now < 0
+
+
 def test_scripted_drive_reads_back_the_commanded_duties() -> None:
     with Bench() as fil:
         policy = drive(fil)
         assert len(policy.answered) == len(SCRIPT) * HOLD  # every sweep answered
+        assert any(reverses(k, ch) for k in range(len(SCRIPT)) for ch in (0, 1))
         for period in fil.periods:
-            _, left, right = SCRIPT[period.index // HOLD]
-            # The answer to a period's sweep is applied in that period: its end reads it.
-            assert period.left == pytest.approx(left, abs=METER_JITTER), period
-            assert period.right == pytest.approx(right, abs=METER_JITTER), period
-            assert (round(period.left), round(period.right)) == (left, right)
-            if period.index % HOLD:  # a whole period under one command: the mean too
-                assert period.left_mean == pytest.approx(left, abs=METER_JITTER), period
-                assert period.right_mean == pytest.approx(right, abs=METER_JITTER), period
+            k, nth = divmod(period.index, HOLD)
+            for ch, (got, mean) in enumerate(
+                ((period.left, period.left_mean), (period.right, period.right_mean))
+            ):
+                want = SCRIPT[k][1 + ch]
+                # The answer to a period's sweep is applied in that period: its end
+                # reads it, unless the channel reverses: then it is still at 0.
+                end = 0 if reverses(k, ch) and nth == 0 else want
+                assert got == pytest.approx(end, abs=METER_JITTER), (period, ch)
+                assert round(got) == end
+                # A whole period under one duty: the mean too.
+                if nth == 2 or (nth == 1 and not reverses(k, ch)):
+                    assert mean == pytest.approx(want, abs=METER_JITTER), (period, ch)
 
 
 def test_lockstep_runs_are_reproducible() -> None:

@@ -1,5 +1,6 @@
 """Safety of the firmware on simavr: the 250 ms motor watchdog, STOP always
-obeyed, and the hardware watchdog resetting a stalled main loop."""
+obeyed, the hardware watchdog resetting a stalled main loop, the device
+disarmed after every reset until a STOP arms it, and the UART under load."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from fil_helpers import (
     DeviceStatus,
     Heartbeat,
     Motion,
+    Overrun,
     Policy,
     Reset,
     SensorFrame,
@@ -28,8 +30,10 @@ WATCHDOG_US = 250_000  # [us] the protocol's motor watchdog
 #: sweep (100 ms) of tolerance on top covers both with room.
 SWEEP_US = 100_000
 LOOP_TICK_US = 1_000  # [us] the firmware's loop runs at least once per 1 ms tick
-COMMAND_WIRE_US = 13 * 10 * 1e6 / 117_647  # [us] a MOTOR_COMMAND at the firmware's 117,647 bit/s
+COMMAND_WIRE_US = 13 * 10 * 1e6 / 250_000  # [us] a MOTOR_COMMAND at the firmware's 250,000 bit/s
 STALL_MAGIC = 0x057A11ED  # ED_TEST_STALL_MAGIC in firmware/src/device.h
+BLOCK_MAGIC = 0x0B10C4ED  # ED_TEST_BLOCK_MAGIC: interrupts off for 2 ms
+DISARMED, WATCHDOG_RESET = 3, 0x08  # WatchdogState.DISARMED, ResetCause.WATCHDOG
 HW_WATCHDOG_US = (120_000, 140_000)  # [us] WDP = 3: 16K cycles of 128 kHz = 128 ms
 
 
@@ -128,13 +132,15 @@ def test_stop_is_applied_whatever_its_sequence_numbers(fil: Bench) -> None:
     assert fil.step(WORLD, policy).left == pytest.approx(500, abs=4)  # a fresh one is
     # The ignored commands did not feed the watchdog: it tripped 250 ms after
     # the STOP and the fresh command re-armed it. Every valid frame is counted,
-    # applied or not: 3 FORWARD, the STOP, the stale and the repeated one.
+    # applied or not: the arming STOP, 3 FORWARD, the STOP, the stale and the
+    # repeated one. Before the arming STOP the device greeted DISARMED.
     statuses = [(s.watchdog, s.commands_received) for s in fil.messages(DeviceStatus)]
-    assert statuses == [(0, 0), (1, 6), (0, 7)]
+    assert statuses == [(DISARMED, 0), (0, 1), (1, 7), (0, 8)]
 
 
-def test_hardware_watchdog_resets_a_stalled_main_loop() -> None:
-    """Test build only (make STALL_TEST=1): a magic HEARTBEAT stalls the loop."""
+def test_a_watchdog_reset_mid_drive_leaves_the_motors_off_until_the_host_arms_again() -> None:
+    """Test build only (make STALL_TEST=1): a magic HEARTBEAT stalls the loop, the
+    hardware watchdog resets the MCU, and the device reboots DISARMED."""
     with Bench(built("stall_firmware")) as fil:
         policy = Policy(FORWARD)
         fil.open_host()
@@ -150,7 +156,7 @@ def test_hardware_watchdog_resets_a_stalled_main_loop() -> None:
 
         fil.step(WORLD, stall)
         before = len(fil.received)
-        for _ in range(4):  # 128 ms to the reset and its greeting, then two sweeps
+        for _ in range(4):  # 128 ms to the reset and its greeting, then sweeps the host answers
             fil.step(WORLD, policy)
         (reset_us,) = [r.t_us for r in fil.of(Reset)]
         assert fil.periods[-1].resets == 1
@@ -158,12 +164,75 @@ def test_hardware_watchdog_resets_a_stalled_main_loop() -> None:
         assert HW_WATCHDOG_US[0] <= delay <= HW_WATCHDOG_US[1]
         stop = first_stop_after(fil.of(Motion), stalled[0].device_time_us)
         assert stop.t_us == reset_us  # the reset itself stops the motors
-        # Rebooted: greeted afresh (counters from zero), sweeps from seq 0, and it obeys again.
+        # Rebooted: greeted afresh, counters from zero, the cause named, DISARMED.
         greeting, *rest = (r.message for r in fil.received[before:])
         assert type(greeting) is DeviceStatus
-        assert (greeting.seq, greeting.commands_received, greeting.watchdog) == (0, 0, 0)
+        assert (greeting.seq, greeting.commands_received) == (0, 0)
+        assert (greeting.watchdog, greeting.reset_cause) == (DISARMED, WATCHDOG_RESET)
         assert [m.seq for m in rest if type(m) is SensorFrame][:2] == [0, 1]
+        # The host's answers are current and valid, yet they move nothing.
+        assert [m for m in fil.of(Motion) if m.t_us > reset_us] == []
+        assert all((p.left, p.right) == (0, 0) for p in fil.periods[-2:])
+        # The host arms the device with a STOP: the next FORWARD drives again.
+        fil.arm()
+        fil.step(WORLD, policy)
+        armed = fil.messages(DeviceStatus)[-1]
+        assert (armed.watchdog, armed.reset_cause) == (0, WATCHDOG_RESET)
         assert fil.periods[-1].left == pytest.approx(500, abs=4)
+
+
+@pytest.mark.parametrize("uart", ["line", "flow"])
+def test_bytes_sent_while_interrupts_are_off_overrun_the_uart_and_are_counted(uart) -> None:
+    """--uart line: host bytes enter at 250,000 bit/s, ready or not. A test-build
+    HEARTBEAT holds interrupts off for 2 ms; of the commands right behind it the
+    AVR keeps three bytes, the rest is lost, and DEVICE_STATUS says RX_OVERFLOW.
+    With flow control (the harness's default) the same bytes all arrive."""
+    with Bench(built("stall_firmware"), uart=uart) as fil:
+        policy = Policy(FORWARD)
+        fil.open_host()
+        fil.step(WORLD, policy)
+
+        def block(message: object) -> bytes | None:
+            if type(message) is not SensorFrame:
+                return None
+            burst = [policy.motor(*FORWARD, message.seq) for _ in range(6)]
+            return encode(Heartbeat(BLOCK_MAGIC, seq=0)) + b"".join(burst)
+
+        fil.step(WORLD, block)
+        for _ in range(9):  # past the periodic status, 1 s after boot
+            fil.step(WORLD, policy)
+        lost = fil.of(Overrun)
+        status = fil.messages(DeviceStatus)[-1]
+    if uart == "line":
+        assert 40 <= lost[-1].total <= 6 * 13  # 2 ms at 40 us a byte, less three kept
+        assert status.fault_flags & 0x0008  # RX_OVERFLOW
+        assert status.crc_errors + status.framing_errors >= 1
+    else:
+        assert lost == [] and status.fault_flags & 0x0008 == 0
+        # The status at 1 s counts the arming STOP, period 0's answer, the burst that
+        # answered period 1, and the answers of periods 2..9.
+        assert status.commands_received == 1 + 1 + 6 + 8
+
+
+def test_the_firmware_keeps_up_with_commands_back_to_back_at_the_line_rate() -> None:
+    with Bench(uart="line") as fil:
+        policy = Policy(FORWARD)
+        fil.open_host()
+
+        def flood(message: object) -> bytes | None:
+            if type(message) is not SensorFrame:
+                return None
+            return b"".join(policy.motor(*FORWARD, message.seq) for _ in range(40))
+
+        for _ in range(10):
+            fil.step(WORLD, flood)
+        for _ in range(11):  # on to the status at 2 s
+            fil.step(WORLD, policy)
+        status = fil.messages(DeviceStatus)[-1]
+        assert fil.of(Overrun) == [] and status.fault_flags == 0
+        # Every one counted: the arming STOP, the floods, the answers of periods 10..19.
+        assert status.commands_received == 1 + 40 * 10 + 10
+        assert (status.crc_errors, status.framing_errors) == (0, 0)
 
 
 def test_the_stall_trigger_is_not_in_the_normal_build(fil: Bench) -> None:
