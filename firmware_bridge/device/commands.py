@@ -4,8 +4,10 @@ The emulator follows it here; the firmware follows the same rule in C
 (``firmware/src/device.c``, ``handle_command``):
 
 - STOP is applied at once whatever its ``seq`` and ``answers_seq``, and
-  always means 0/0 duty;
-- any other action is applied only when it is *current*, answering the
+  always means 0/0 duty; the first STOP since the device started arms it;
+- no other motion is applied before that STOP (the device is *disarmed*
+  after every reset, until the host arms it);
+- any other motion is applied only when it is *current*, answering the
   latest SENSOR_RANGES frame sent or the one before it (a host may be one
   sweep behind), and *new*, its ``seq`` differing from that of the previous
   applied command (a duplicated frame is not obeyed twice);
@@ -35,6 +37,7 @@ class Verdict(enum.Enum):
     """What a device does with one valid MOTOR_COMMAND."""
 
     APPLY = "apply"
+    DISARMED = "disarmed"  # a non-STOP before the first STOP since the device started: ignored
     STALE = "stale"  # answers no current frame (or none was sent yet): ignored
     REPEAT = "repeat"  # repeats the previous applied command's seq: ignored
 
@@ -51,6 +54,7 @@ class CommandFilter:
         self.max_answer_age = max_answer_age
         self.last_sent_seq: int | None = None  # seq of the latest SENSOR_RANGES sent
         self.last_applied_seq: int | None = None  # seq of the previous applied command
+        self.armed = False  # a STOP came since the device started
 
     def sent(self, seq: int) -> None:
         """A SENSOR_RANGES frame with this seq went out."""
@@ -58,7 +62,11 @@ class CommandFilter:
 
     def judge(self, command: MotorCommand) -> Verdict:
         """The verdict on ``command``; an APPLY also becomes the previous applied command."""
-        if command.action != _STOP:
+        if command.action == _STOP:
+            self.armed = True
+        else:
+            if not self.armed:
+                return Verdict.DISARMED
             if self.last_sent_seq is None:
                 return Verdict.STALE
             age = (self.last_sent_seq - command.answers_seq) % SEQ_MODULO

@@ -21,6 +21,7 @@ __all__ = [
     "DEFAULT_SCENARIO",
     "DEVICES",
     "FIRMWARE_VERSION",
+    "MAX_HELD_SWEEPS",
     "REPLY_TIMEOUT_S",
     "STATUS_EVERY_FRAMES",
     "STATUS_PERIOD_S",
@@ -31,7 +32,10 @@ __all__ = [
     "Mode",
 ]
 
-FIRMWARE_VERSION = 0x0100  # major << 8 | minor of the emulated firmware
+FIRMWARE_VERSION = 0x0200  # major << 8 | minor of the emulated firmware
+#: [sweeps] A missed ping repeats the sensor's last good reading (HELD) at most
+#: this many sweeps in a row: ED_MAX_HELD_SWEEPS of firmware/src/board_config.h.
+MAX_HELD_SWEEPS = 2
 WATCHDOG_TIMEOUT_S = 0.25  # [s] realtime: motors stop this long after the last valid command
 REPLY_TIMEOUT_S = 0.05  # [s] lockstep: wait this long for the answer to a frame
 WATCHDOG_FRAMES = 5  # lockstep: missed exchanges in a row that stop the motors

@@ -17,8 +17,10 @@ stops the motors by itself when commands stop coming (device watchdog).
   valid command.
 
 Which commands are obeyed is the protocol's rule (:mod:`.commands`): STOP
-always, other actions only when they answer a current frame and do not
-repeat the previous command's seq. The world's kernels are compiled before
+always (the first one arms the device, DISARMED from its start), other
+motions only when armed, answering a current frame and not repeating the
+previous command's seq. A ping the fault injector makes miss is held or
+times out as in the firmware (:mod:`.echo_hold`). The world's kernels are compiled before
 the port is opened, so the device can serve from the moment it announces.
 
 Episode ``i`` resets the world with seed ``seed + i``, the rule of
@@ -35,18 +37,20 @@ import time
 from echodrive.firmware_bridge.device.announce import Announcement
 from echodrive.firmware_bridge.device.commands import MAX_ANSWER_AGE, CommandFilter, Verdict
 from echodrive.firmware_bridge.device.config import FIRMWARE_VERSION, EmulatorConfig, Mode
+from echodrive.firmware_bridge.device.echo_hold import HeldReadings
 from echodrive.firmware_bridge.device.faults import FaultInjector
 from echodrive.firmware_bridge.device.plant import sweep_from_obs
 from echodrive.firmware_bridge.device.report import FrameCounts, summary_of
 from echodrive.firmware_bridge.device.transport import DeviceTransport, make_transport
 from echodrive.firmware_bridge.device.watchdog import MotorWatchdog
 from echodrive.firmware_bridge.device.world import DeviceWorld
-from echodrive.firmware_bridge.fields import SEQ_MODULO, U16_MAX, U32_MAX
+from echodrive.firmware_bridge.fields import SEQ_MODULO, U8_MAX, U16_MAX, U32_MAX
 from echodrive.firmware_bridge.messages import (
     DeviceStatus,
     FaultFlags,
     Heartbeat,
     MotorCommand,
+    ResetCause,
     SensorFrame,
     WatchdogState,
 )
@@ -80,6 +84,7 @@ class DeviceEmulator:
         self.drive = self.world.drive
         self.transport = transport or make_transport(config, self.injector)
         self.watchdog = MotorWatchdog()
+        self.held = HeldReadings()
         lockstep = config.mode is Mode.LOCKSTEP
         self.commands = CommandFilter(0 if lockstep else MAX_ANSWER_AGE)
         self._stop = threading.Event()
@@ -225,6 +230,7 @@ class DeviceEmulator:
         if self.injector.spec.sensors_faulty:
             sent = self.counts.sensor_frames_sent
             self.injector.corrupt_readings(ranges, status, self._elapsed(), sent)
+        self.held.apply(ranges, status, self.injector.missed_pings())
         seq = self._sensor_seq
         frame = SensorFrame(tuple(ranges), tuple(status), self._device_time_us(), seq)
         if not self.transport.send(frame):
@@ -247,8 +253,11 @@ class DeviceEmulator:
             fault_flags=int(flags),
             watchdog=int(self.watchdog.state),
             crc_errors=min(rx.crc_errors, U16_MAX),
-            framing_errors=min(rx.frames_rejected - rx.crc_errors, U16_MAX),
+            framing_errors=min(rx.frames_rejected - rx.crc_errors - rx.unknown_motions, U16_MAX),
             commands_received=self.counts.commands_received & U32_MAX,
+            reset_cause=int(ResetCause.POWER_ON),  # the emulator starts as from power-up
+            max_held_sweeps=self.held.max_held_sweeps,
+            unknown_motions=min(rx.unknown_motions, U8_MAX),
             seq=self._status_seq,
         )
         if self.transport.send(status):
@@ -279,6 +288,9 @@ class DeviceEmulator:
     def _obey(self, command: MotorCommand, now: float) -> bool:
         """Apply ``command`` if the protocol's rule says so (counting it either way)."""
         verdict = self.commands.judge(command)
+        if verdict is Verdict.DISARMED:
+            self.counts.disarmed_commands += 1
+            return False
         if verdict is Verdict.STALE:
             self.counts.stale_commands += 1
             return False
@@ -288,7 +300,7 @@ class DeviceEmulator:
         self._duty = CommandFilter.duty(command)
         self.counts.commands_applied += 1
         if self.watchdog.feed(now):
-            self._send_status()  # tell the host the watchdog is armed again
+            self._send_status()  # tell the host the watchdog is armed (again)
         return True
 
     def _trip(self) -> None:
@@ -309,11 +321,14 @@ class DeviceEmulator:
             answered = False
             for command in self._handle(self.transport.poll(remaining)):
                 # A STOP out of turn (the host's watchdog or exit) is obeyed but
-                # is no answer: only the answer to the pending frame steps the world.
-                # Commands read after the answer in the same batch are obeyed too
-                # (the exit STOP often arrives with the last answer).
+                # is no answer: only the answer to the pending frame steps the world,
+                # and the STOP that arms the device answers nothing (a host that
+                # just connected names a frame it never saw). Commands read after
+                # the answer in the same batch are obeyed too (the exit STOP often
+                # arrives with the last answer).
+                armed = self.commands.armed
                 applied = self._obey(command, time.monotonic())
-                if applied and command.answers_seq == seq and not answered:
+                if applied and armed and command.answers_seq == seq and not answered:
                     self._step_world()
                     answered = True
             if answered:

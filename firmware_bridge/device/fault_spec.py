@@ -73,6 +73,9 @@ class FaultSpec:
     stall: TimedFault | None = None  # the device freezes (no reads, no writes)
     disconnect: TimedFault | None = None  # the port disappears and returns
     noecho_p: float = 0.0  # per reading: the ping reports no echo
+    miss_p: float = (
+        0.0  # per reading: the ping misses (no echo pulse); the device holds or times out
+    )
     stuck_sensor: int | None = None  # sensor index whose reading freezes
     stuck_at: Trigger = Trigger(0.0, TriggerUnit.FRAMES)
     rx_drop_p: float = 0.0  # per byte received
@@ -89,7 +92,7 @@ class FaultSpec:
 
     @property
     def sensors_faulty(self) -> bool:
-        return self.noecho_p > 0 or self.stuck_sensor is not None
+        return self.noecho_p > 0 or self.miss_p > 0 or self.stuck_sensor is not None
 
     def to_string(self) -> str:
         """The spec in the grammar :func:`parse_fault_spec` reads (round trip)."""
@@ -107,6 +110,8 @@ class FaultSpec:
             items.append(f"disconnect_at={self.disconnect.at}:{self.disconnect.duration_s:g}")
         if self.noecho_p:
             items.append(f"noecho={self.noecho_p:g}")
+        if self.miss_p:
+            items.append(f"miss={self.miss_p:g}")
         if self.stuck_sensor is not None:
             items.append(f"stuck={self.stuck_sensor}:{self.stuck_at}")
         for key, attr in (("rxdrop", "rx_drop_p"), ("rxflip", "rx_flip_p")):
@@ -177,8 +182,8 @@ def _timed(key: str, value: str) -> TimedFault:
 
 
 def _parse_item(key: str, value: str, fields: dict) -> None:
-    if key in ("drop", "flip", "noecho", "rxdrop", "rxflip"):
-        attr = {"drop": "drop_p", "flip": "flip_p", "noecho": "noecho_p"}.get(key)
+    if key in ("drop", "flip", "noecho", "miss", "rxdrop", "rxflip"):
+        attr = {"drop": "drop_p", "flip": "flip_p", "noecho": "noecho_p", "miss": "miss_p"}.get(key)
         attr = attr or {"rxdrop": "rx_drop_p", "rxflip": "rx_flip_p"}[key]
         fields[attr] = _probability(key, value)
     elif key == "burst":
@@ -205,7 +210,7 @@ def _parse_item(key: str, value: str, fields: dict) -> None:
 
 FAULT_KEYS = (
     "drop", "flip", "burst", "delay", "stall", "disconnect_at",
-    "noecho", "stuck", "rxdrop", "rxflip", "seed",
+    "noecho", "miss", "stuck", "rxdrop", "rxflip", "seed",
 )  # fmt: skip
 
 

@@ -39,6 +39,7 @@ class FaultCounters:
     frames_delayed: int = 0
     delay_s_total: float = 0.0  # [s]
     noecho_readings: int = 0  # valid readings replaced by no-echo
+    missed_pings: int = 0  # pings made to miss (the device then holds or times out)
     stuck_readings: int = 0  # readings of the stuck sensor served frozen
     stuck_readings_differing: int = 0  # ... of which differed from the true reading
     rx_chunks_corrupted: int = 0
@@ -185,6 +186,14 @@ class FaultInjector:
         return body
 
     # -- sensors ----------------------------------------------------------------
+
+    def missed_pings(self) -> list[bool]:
+        """Which of this sweep's pings miss (``miss=P``); none without that fault."""
+        if self.spec.miss_p <= 0:
+            return [False] * NUM_SENSORS
+        missed = (self._rng.random(NUM_SENSORS) < self.spec.miss_p).tolist()
+        self.counters.missed_pings += sum(missed)
+        return missed
 
     def corrupt_readings(
         self, ranges_mm: list[int], status: list[int], elapsed_s: float, frames_sent: int

@@ -45,6 +45,7 @@ class FrameCounts:
     status_frames_sent: int = 0
     commands_received: int = 0  # valid MOTOR_COMMANDs
     commands_applied: int = 0  # obeyed by the rule of device/commands.py
+    disarmed_commands: int = 0  # ignored: a non-STOP before the STOP that arms the device
     stale_commands: int = 0  # ignored: a non-STOP answering no current frame
     repeated_commands: int = 0  # ignored: a non-STOP repeating the last applied seq
     heartbeats_received: int = 0
@@ -96,6 +97,11 @@ def summary_of(emu: DeviceEmulator, episodes: list[EpisodeRecord], elapsed_s: fl
             "trips": [trip.to_dict() for trip in emu.watchdog.trips],
             "trip_count": len(emu.watchdog.trips),
             "state": emu.watchdog.state.name,
+        },
+        "held_readings": {
+            "max_held_sweeps": emu.held.max_held_sweeps,
+            "held": emu.held.held_readings,
+            "timeouts": emu.held.timeouts,
         },
         "drive_model": {
             "wheel_speed_max_mps": emu.drive.wheel_speed_max_mps,

@@ -24,19 +24,20 @@ class WatchdogTrip:
 class MotorWatchdog:
     """Stops the motors when valid commands stop; trips only after a command was seen.
 
-    At boot the motors are already stopped, so the watchdog does not trip
-    before the host's first command (nor twice without a command between).
+    At boot the motors are already stopped and the device is DISARMED until
+    the host's first STOP (:mod:`.commands`), so the watchdog does not trip
+    before the first applied command (nor twice without a command between).
     """
 
     def __init__(self) -> None:
-        self.state = WatchdogState.ARMED
+        self.state = WatchdogState.DISARMED
         self.last_command_s: float | None = None  # [monotonic s]
         self.misses = 0
         self.trips: list[WatchdogTrip] = []
 
     def feed(self, now: float) -> bool:
-        """A valid command arrived; True if this re-arms a tripped watchdog."""
-        rearmed = self.state is WatchdogState.TRIPPED
+        """A command was applied; True if this arms the watchdog (it was tripped or disarmed)."""
+        rearmed = self.state is not WatchdogState.ARMED
         self.state = WatchdogState.ARMED
         self.last_command_s = now
         self.misses = 0

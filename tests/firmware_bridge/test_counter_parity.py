@@ -15,9 +15,15 @@ import can
 import pytest
 import serial
 
-from echodrive.firmware_bridge.codec.can_codec import CanDecoder, CanEncoder, Node
+from echodrive.firmware_bridge.codec.can_codec import CanDecoder, CanEncoder, Node, frame_crc
+from echodrive.firmware_bridge.codec.cobs import cobs_decode
 from echodrive.firmware_bridge.codec.counters import DecoderCounters
-from echodrive.firmware_bridge.codec.serial_codec import Reject, check_frame, encode
+from echodrive.firmware_bridge.codec.serial_codec import (
+    Reject,
+    check_frame,
+    encode,
+    frame_from_body,
+)
 from echodrive.firmware_bridge.codec.serial_decoder import FrameDecoder
 from echodrive.firmware_bridge.device.config import EmulatorConfig
 from echodrive.firmware_bridge.device.emulator import DeviceEmulator
@@ -40,6 +46,22 @@ def corrupted_serial(message) -> bytes:
         if check_frame(bytes(damaged[:-1])) == (Reject.CRC, "CRC mismatch"):
             return bytes(damaged)
     raise AssertionError("no single-bit CRC error found")
+
+
+def unknown_motion_serial() -> bytes:
+    """COMMAND with action code 9: a good CRC around a code that is no Motion."""
+    body = bytearray(cobs_decode(encode(COMMAND)[:-1])[:-2])
+    body[3] = 9
+    return frame_from_body(bytes(body))
+
+
+def unknown_motion_can() -> list[can.Message]:
+    """COMMAND with action code 9 in the DBC's 4-bit field, CRC-8 recomputed. Its
+    alive counter is 15, so that the good command after it (counter 0) is the next."""
+    (frame,) = CanEncoder(Node.HOST).encode(COMMAND)
+    frame.data[1] = 15 | 9 << 4
+    frame.data[0] = frame_crc(frame.arbitration_id, frame.data)
+    return [frame]
 
 
 def corrupted_can(encoder: CanEncoder, message) -> list[can.Message]:
@@ -102,10 +124,13 @@ BAD_COMMAND = {
         can.Message(arbitration_id=CanEncoder(Node.HOST).encode(COMMAND)[0].arbitration_id,
                     is_extended_id=False, data=b"\x00\x01\x02\x03")
     ],
+    (LinkKind.SERIAL, "motion"): unknown_motion_serial,
+    (LinkKind.CAN_VIRTUAL, "motion"): unknown_motion_can,
 }  # fmt: skip
 EXPECTED = {
     "crc": ONE_CRC_ERROR,
     "framing": DecoderCounters(framing_errors=1, frames_rejected=1),
+    "motion": DecoderCounters(other_errors=1, unknown_motions=1, frames_rejected=1),
 }
 
 
@@ -137,13 +162,16 @@ def _poll_until_command(emu: DeviceEmulator) -> None:
     raise AssertionError("the device never received the good command")
 
 
-@pytest.mark.parametrize("fault", ["crc", "framing"])
+@pytest.mark.parametrize("fault", ["crc", "framing", "motion"])
 @pytest.mark.parametrize("kind", [LinkKind.SERIAL, LinkKind.CAN_VIRTUAL])
 def test_a_damaged_command_is_one_bad_command_at_the_device_on_either_wire(kind, fault, tmp_path):
+    """An unknown motion code (9) too: one ``unknown_motions`` on either wire, the
+    name the emulator's summary shares with DEVICE_STATUS (the firmware's included)."""
     port = f"parity-dev-{os.getpid()}" if kind is LinkKind.CAN_VIRTUAL else None
     with DeviceEmulator(EmulatorConfig(link_kind=kind, port=port)) as emu:
         _send_to_device(emu, kind, fault)
         summary = emu.summary()
     assert errors_only(DecoderCounters(**summary["rx_errors"])) == EXPECTED[fault]
+    assert summary["bad_frames_received"].get("unknown_motions", 0) == (fault == "motion")
     merged = merge_summaries(summary, RUNTIME_SUMMARY, 0.0, tmp_path)
     assert merged["frames"]["commands_bad_at_device"] == 1

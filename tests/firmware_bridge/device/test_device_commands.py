@@ -14,7 +14,7 @@ from echodrive.firmware_bridge.device.commands import CommandFilter, Verdict
 from echodrive.firmware_bridge.device.config import EmulatorConfig, Mode
 from echodrive.firmware_bridge.device.emulator import LINGER_S, DeviceEmulator
 from echodrive.firmware_bridge.messages import MotorCommand, SensorFrame
-from echodrive.layout import Action
+from echodrive.layout import Action, Motion
 
 FORWARD, STOP = int(Action.FORWARD), int(Action.STOP)
 
@@ -32,8 +32,19 @@ def test_stop_is_always_applied_and_means_zero_duty():
     assert CommandFilter.duty(cmd(STOP, 10, 1, (300, 300))) == (0, 0)
 
 
+def test_no_motion_is_obeyed_before_the_stop_that_arms_the_device():
+    f = CommandFilter()
+    f.sent(0)
+    for motion in (FORWARD, *range(2, 8)):  # every Motion but STOP
+        assert f.judge(cmd(motion, 0, motion)) is Verdict.DISARMED
+    assert f.judge(cmd(STOP, 200, 9)) is Verdict.APPLY and f.armed
+    assert f.judge(cmd(int(Motion.SPIN_LEFT), 0, 10, (-200, 200))) is Verdict.APPLY
+    assert CommandFilter.duty(cmd(int(Motion.MANUAL), 0, 11, (-1000, 350))) == (-1000, 350)
+
+
 def test_other_actions_need_a_current_frame_and_a_new_seq():
     f = CommandFilter()
+    f.judge(cmd(STOP, 0, 99))  # armed
     assert f.judge(cmd(FORWARD, 0, 0)) is Verdict.STALE  # no frame sent yet
     f.sent(255)
     f.sent(0)  # the latest frame; 255 is the one before (mod 256)
@@ -42,6 +53,7 @@ def test_other_actions_need_a_current_frame_and_a_new_seq():
     assert f.judge(cmd(FORWARD, 0, 5)) is Verdict.REPEAT  # the same seq again
     assert f.judge(cmd(FORWARD, 0, 6)) is Verdict.APPLY
     lockstep = CommandFilter(max_answer_age=0)
+    lockstep.judge(cmd(STOP, 0, 99))
     lockstep.sent(7)
     assert lockstep.judge(cmd(FORWARD, 6, 0)) is Verdict.STALE
     assert lockstep.judge(cmd(FORWARD, 7, 0)) is Verdict.APPLY
@@ -51,9 +63,10 @@ class _Host:
     """pyserial and the reference decoder on the emulator's pty."""
 
     def __init__(self, path: str) -> None:
-        self.port = serial.Serial(path, 115200, timeout=0.02)
+        self.port = serial.Serial(path, 250000, timeout=0.02)
         self.decoder = FrameDecoder()
         self.seq = 0
+        self.send(STOP, 0)  # arm the device, as the runtime does on connecting
 
     def frame(self, timeout_s: float = 10.0) -> SensorFrame:
         deadline = time.monotonic() + timeout_s
@@ -93,7 +106,7 @@ def test_lockstep_obeys_a_stop_out_of_turn_without_stepping_the_world():
         host.send(FORWARD, pending.seq)  # the real answer still steps the world
         host.frame()
         frames = emu.summary()["frames"]
-        assert frames["world_steps"] == 4 and frames["commands_applied"] == 5
+        assert frames["world_steps"] == 4 and frames["commands_applied"] == 6  # arming STOP too
         assert frames["stale_commands"] == 0 and frames["lost_exchanges"] == 0
     finally:
         host.port.close()
@@ -110,12 +123,12 @@ def test_realtime_ignores_stale_and_repeated_commands_and_counts_them():
         host.port.write(encode(MotorCommand(FORWARD, 500, 500, f.seq, 9)))
         host.port.write(encode(MotorCommand(FORWARD, 300, 700, f.seq, 9)))  # a repeat of 9
         deadline = time.monotonic() + 5
-        while emu.summary()["frames"]["commands_received"] < 3 and time.monotonic() < deadline:
+        while emu.summary()["frames"]["commands_received"] < 4 and time.monotonic() < deadline:
             time.sleep(0.01)
         frames = emu.summary()["frames"]
         assert (frames["stale_commands"], frames["repeated_commands"]) == (1, 1)
         # Only the first seq 9 was obeyed (500/500; the 300/700 repeat was not).
-        assert frames["commands_applied"] == 1 and emu._duty in ((500, 500), (0, 0))
+        assert frames["commands_applied"] == 2 and emu._duty in ((500, 500), (0, 0))
     finally:
         host.port.close()
         emu.stop()
@@ -140,7 +153,7 @@ def test_a_step_budget_sends_no_sweep_after_the_last_step_and_takes_the_exit_sto
     summary = emu.stop()
     f = summary["frames"]
     assert (f["sensor_frames_sent"], f["world_steps"], f["lost_exchanges"]) == (5, 5, 0)
-    assert (f["commands_received"], f["commands_applied"]) == (6, 6)
+    assert (f["commands_received"], f["commands_applied"]) == (7, 7)  # the arming STOP too
     assert summary["watchdog"]["trip_count"] == 0
 
 

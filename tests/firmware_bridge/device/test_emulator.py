@@ -23,15 +23,16 @@ import serial
 
 from echodrive.firmware_bridge.codec.serial_codec import encode
 from echodrive.firmware_bridge.codec.serial_decoder import FrameDecoder
-from echodrive.firmware_bridge.device.config import EmulatorConfig, Mode
+from echodrive.firmware_bridge.device.config import MAX_HELD_SWEEPS, EmulatorConfig, Mode
 from echodrive.firmware_bridge.device.emulator import DeviceEmulator
 from echodrive.firmware_bridge.device.fault_spec import parse_fault_spec
-from echodrive.firmware_bridge.fields import MM_TO_M
+from echodrive.firmware_bridge.fields import HELD_BIT, MM_TO_M, NO_ECHO_BIT
 from echodrive.firmware_bridge.messages import (
     DeviceStatus,
     FaultFlags,
     MotorCommand,
     SensorFrame,
+    SensorStatus,
     WatchdogState,
 )
 from echodrive.firmware_bridge.wire import LinkKind, wire_time_s
@@ -41,6 +42,7 @@ from echodrive.sim.baselines import POLICIES
 from echodrive.sim.outcomes import outcome_of
 
 pytestmark = pytest.mark.timeout(120)
+NO_ECHO_TIMEOUT = NO_ECHO_BIT | int(SensorStatus.TIMEOUT)
 
 
 def to_metres(frame: SensorFrame) -> np.ndarray:
@@ -51,14 +53,22 @@ def to_metres(frame: SensorFrame) -> np.ndarray:
 class Host:
     """A minimal car computer on the emulator's pty: pyserial plus the real decoder."""
 
-    def __init__(self, path: str) -> None:
+    def __init__(self, path: str, arm: bool = True) -> None:
         self.path = path
-        self.port = serial.Serial(path, 115200, timeout=0.02)
+        self.port = serial.Serial(path, 250000, timeout=0.02)
         self.decoder = FrameDecoder()
         self.statuses: list[DeviceStatus] = []
         self.frames: list[tuple[float, SensorFrame]] = []  # (arrival [monotonic s], frame)
         self._seq = 0
         self._queue: list[SensorFrame] = []
+        self._arming = arm
+        if arm:  # as the runtime does on connecting: the device obeys no motion before a STOP
+            self._arm()
+
+    def _arm(self) -> None:
+        """A STOP, again while the device says DISARMED (one lost to a fault), as Link.arm."""
+        self.port.write(encode(MotorCommand(int(Action.STOP), 0, 0, 0, self._seq)))
+        self._seq = (self._seq + 1) & 0xFF
 
     def recv(self, timeout_s: float) -> SensorFrame | None:
         deadline = time.monotonic() + timeout_s
@@ -71,6 +81,8 @@ class Host:
                     self._queue.append(m)
                 elif type(m) is DeviceStatus:
                     self.statuses.append(m)
+                    if self._arming and m.watchdog == WatchdogState.DISARMED:
+                        self._arm()
         return self._queue.pop(0) if self._queue else None
 
     def answer(self, frame: SensorFrame, action: Action = Action.FORWARD) -> float:
@@ -374,6 +386,26 @@ def test_stall_freezes_the_device_for_its_duration():
     assert len(events) == 1 and events[0]["frame"] == 20 and events[0]["duration_s"] == 0.4
 
 
+def test_the_emulator_holds_missed_pings_as_the_firmware_does():
+    summary, host = _faulty_forward_run("miss=0.3", max_steps=120)
+    assert summary["faults_injected"]["missed_pings"] > 0
+    counts = summary["held_readings"]
+    assert counts["max_held_sweeps"] == MAX_HELD_SWEEPS == 2
+    held = timeouts = 0
+    for i in range(7):
+        run = 0  # HELD readings in a row of sensor i
+        for _, frame in host.frames:
+            bits = frame.status[i]
+            run = run + 1 if bits & HELD_BIT else 0
+            assert run <= MAX_HELD_SWEEPS
+            held += bool(bits & HELD_BIT)
+            timeouts += bits == NO_ECHO_TIMEOUT
+    assert held > 0 and timeouts > 0  # 0.3 per ping: three in a row happen
+    # Every reading the device sent was heard: the host saw what it counted.
+    assert (held, timeouts) == (counts["held"], counts["timeouts"])
+    assert host.statuses[-1].max_held_sweeps == MAX_HELD_SWEEPS
+
+
 def test_rx_faults_are_reported_in_device_status():
     summary, host = _faulty_forward_run("rxflip=0.01", max_steps=60, status_every_frames=10)
     bad = summary["bad_frames_received"]
@@ -428,9 +460,13 @@ def test_can_virtual_lockstep_matches_simulation_and_detects_flips():
     )  # fmt: skip
     bus = can.Bus(interface="virtual", channel="emu-test")
     encoder, decoder = CanEncoder(Node.HOST), CanDecoder(Node.HOST)
-    seq = 0
+    seq = 1
     try:
         with running(cfg) as emu:
+            # Arm it; on CAN the device cannot see the host come, and its first
+            # sweep is out already: the arming STOP names it, but answers nothing.
+            for f in encoder.encode(MotorCommand(int(Action.STOP), 0, 0, 0, 0)):
+                bus.send(f)
             deadline = time.monotonic() + 60
             while not emu.finished.is_set() and time.monotonic() < deadline:
                 frame = bus.recv(0.05)
@@ -560,8 +596,10 @@ def test_cli_slcan_serves_a_python_can_host(tmp_path):
         assert kind == "can-slcan"
         bus = can.Bus(interface="slcan", channel=path, bitrate=500_000)
         encoder, decoder = CanEncoder(Node.HOST), CanDecoder(Node.HOST)
-        answered, seq = 0, 0
+        answered, seq = 0, 1
         try:
+            for f in encoder.encode(MotorCommand(int(Action.STOP), 0, 0, 0, 0)):  # arm it
+                bus.send(f)
             deadline = time.monotonic() + 30
             while proc.poll() is None and time.monotonic() < deadline:
                 with contextlib.suppress(can.CanOperationError):
@@ -579,6 +617,6 @@ def test_cli_slcan_serves_a_python_can_host(tmp_path):
         _kill(proc)
     summary = json.loads(summary_path.read_text())
     # Answers that arrive after the device gave up on a frame are counted as stale.
-    assert summary["frames"]["commands_applied"] == 10
+    assert summary["frames"]["commands_applied"] == 1 + 10  # the arming STOP, the answers
     assert answered == 10 + summary["frames"]["stale_commands"]
     assert summary["episodes"][0]["outcome"] == "TP"
