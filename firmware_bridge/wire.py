@@ -13,13 +13,17 @@ __all__ = [
     "CAN_FRAME_OVERHEAD_BITS",
     "DEFAULT_BAUD",
     "DEFAULT_BITRATE",
+    "SLCAN_TTY_BAUD",
     "UART_BITS_PER_BYTE",
     "LinkKind",
     "can_frame_bits",
     "wire_time_s",
 ]
 
-DEFAULT_BAUD = 115_200  # [bit/s] UART rate of serial links and of slcan adapters' ttys
+#: [bit/s] UART rate of serial links, the firmware's default: exact at 16 MHz
+#: (docs/firmware.md, "Baud rate"); 115,200 stays selectable (``?baud=115200``).
+DEFAULT_BAUD = 250_000
+SLCAN_TTY_BAUD = 115_200  # [bit/s] tty rate of slcan adapters (USB CDC ones ignore it)
 DEFAULT_BITRATE = 500_000  # [bit/s] nominal CAN bit rate of the car's bus
 UART_BITS_PER_BYTE = 10  # 8N1: start bit, 8 data bits, stop bit
 #: Nominal bits of a CAN 2.0A data frame besides its data (SOF, ID, control,

@@ -7,6 +7,7 @@ under the same names. Nothing here imports the emulated device.
 
 from echodrive.firmware_bridge.host.base import (
     DEFAULT_SEND_TIMEOUT_S,
+    DeviceReset,
     Link,
     LinkCounters,
     open_error,
@@ -19,6 +20,7 @@ __all__ = [
     "DEFAULT_BAUD",
     "DEFAULT_BITRATE",
     "DEFAULT_SEND_TIMEOUT_S",
+    "DeviceReset",
     "Link",
     "LinkCounters",
     "LinkKind",

@@ -32,9 +32,12 @@ from echodrive.firmware_bridge.messages import (
     Heartbeat,
     Message,
     MotorCommand,
+    ResetCause,
     SensorFrame,
+    WatchdogState,
 )
 from echodrive.firmware_bridge.wire import LinkKind
+from echodrive.layout import Motion
 
 log = logging.getLogger(__name__)
 
@@ -127,6 +130,20 @@ def open_error(url: LinkUrl, exc: BaseException) -> LinkError:
 
 
 @dataclass(frozen=True)
+class DeviceReset:
+    """A reset of the device this link did not ask for: it was armed and is DISARMED again."""
+
+    at_s: float  # [s] since the link opened
+    cause: int  # ResetCause bits the device reported
+
+    @property
+    def cause_names(self) -> str:
+        """The causes as words, e.g. ``watchdog``; ``unknown`` when no bit is set."""
+        names = [c.name.lower() for c in ResetCause if c and self.cause & c]
+        return "+".join(names) or "unknown"
+
+
+@dataclass(frozen=True)
 class LinkCounters(DecoderCounters):
     """What a link sent and received, and every kind of bad input its decoder detected.
 
@@ -175,6 +192,10 @@ class Link(abc.ABC):
         self._tally = _Tally()
         self._next_seq: dict[type, int] = {}  # per message type, before the modulo
         self._closed = False
+        self._arming = False  # arm() sent its STOP; the device has not said ARMED yet
+        self._armed = False  # the device said it was armed since arm()
+        self._last_sensor_seq = 0  # of the last SensorFrame received, for the arming STOPs
+        self._resets: list[DeviceReset] = []
 
     # -- public API (template methods) ------------------------------------------
 
@@ -188,6 +209,28 @@ class Link(abc.ABC):
         self._guarded("send", self._send_internal, numbered, _checked_timeout(timeout))
         self._next_seq[type(message)] = seq
         self._tally.frames_sent += 1
+
+    def arm(self, answers_seq: int | None = None, timeout: float = DEFAULT_SEND_TIMEOUT_S) -> None:
+        """Arm the device: a STOP, the first thing to send after opening the link.
+
+        A device is DISARMED after every reset and obeys no motion until a
+        STOP (docs/protocol.md, "Starting to talk"). If it sweeps while its
+        last status still says DISARMED (the STOP came while it was booting),
+        the link sends another STOP with the next sensor frame it receives;
+        once it said armed, a DISARMED status means it reset again unasked,
+        recorded for :meth:`take_device_resets`. The STOP answers
+        ``answers_seq``, by default the last sensor frame received, as every
+        STOP out of the control cycle does.
+        """
+        seq = self._last_sensor_seq if answers_seq is None else answers_seq
+        self.send(MotorCommand(int(Motion.STOP), 0, 0, answers_seq=seq), timeout)
+        self._arming = True
+        self._armed = False
+
+    def take_device_resets(self) -> list[DeviceReset]:
+        """The resets of an armed device seen since the last call (each also logged)."""
+        resets, self._resets = self._resets, []
+        return resets
 
     def heartbeat(self, timeout: float = DEFAULT_SEND_TIMEOUT_S) -> None:
         """Send a Heartbeat carrying the time since this link opened."""
@@ -211,6 +254,9 @@ class Link(abc.ABC):
                 self._tally.frames_received += 1
                 if isinstance(message, SensorFrame):
                     self._tally.sensor_frames += 1
+                    self._last_sensor_seq = message.seq
+                    if self._arming and self._disarmed():
+                        self.arm(message.seq)  # sweeping, yet our STOP never reached it
                     return message
                 self._note(message)
             if time.monotonic() >= deadline:
@@ -277,11 +323,30 @@ class Link(abc.ABC):
         if isinstance(message, DeviceStatus):
             self.last_status = message
             self._tally.statuses_received += 1
+            self._track_arming(message)
         elif isinstance(message, Heartbeat):
             self.last_heartbeat = message
             self._tally.heartbeats_received += 1
         else:
             self._tally.unexpected_received += 1
+
+    def _disarmed(self) -> bool:
+        return self.last_status is not None and self.last_status.watchdog == WatchdogState.DISARMED
+
+    def _track_arming(self, status: DeviceStatus) -> None:
+        """After arm(): note the device armed; record a reset once it was (see :meth:`arm`)."""
+        if status.watchdog != WatchdogState.DISARMED:
+            if self._arming:
+                self._arming, self._armed = False, True
+        elif self._armed:
+            self._armed = False
+            reset = DeviceReset(round(time.monotonic() - self._opened_s, 6), status.reset_cause)
+            self._resets.append(reset)
+            log.warning(
+                "%s: the device reset (%s) %.1f s after the link opened: it stays disarmed, "
+                "motors off, until the link is opened again",
+                self.url.text, reset.cause_names, reset.at_s,
+            )  # fmt: skip
 
     def _check_open(self) -> None:
         if self._closed:

@@ -21,7 +21,7 @@ READ_CHUNK_BYTES = 4096  # upper bound per read; a sensor frame is a few dozen b
 
 
 class SerialLink(Link):
-    """A UART to the microcontroller, e.g. ``serial:/dev/ttyUSB0?baud=115200``.
+    """A UART to the microcontroller, e.g. ``serial:/dev/ttyUSB0?baud=250000``.
 
     The port is opened exclusively (a second host gets "busy" instead of
     stealing bytes). Any pyserial URL works as the path, e.g. ``loop://``.

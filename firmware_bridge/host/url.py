@@ -2,7 +2,7 @@
 
 ::
 
-    serial:/dev/ttyUSB0?baud=115200
+    serial:/dev/ttyUSB0?baud=250000
     can:slcan:/dev/ttyACM0?bitrate=500000
     can:socketcan:can0
     can:virtual:bench
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from urllib.parse import parse_qsl
 
 from echodrive.errors import ConfigError
-from echodrive.firmware_bridge.wire import DEFAULT_BAUD, DEFAULT_BITRATE, LinkKind
+from echodrive.firmware_bridge.wire import DEFAULT_BAUD, DEFAULT_BITRATE, SLCAN_TTY_BAUD, LinkKind
 
 __all__ = ["MAX_SETTLE_S", "LinkUrl", "link_url_for", "parse_link_url"]
 
@@ -61,7 +61,7 @@ def link_url_for(kind: LinkKind, channel: str, baud: int = DEFAULT_BAUD) -> str:
 
 def _bad(url: str, what: str) -> ConfigError:
     return ConfigError(
-        f"link URL {url!r}: {what} (examples: serial:/dev/ttyUSB0?baud=115200, "
+        f"link URL {url!r}: {what} (examples: serial:/dev/ttyUSB0?baud=250000, "
         "can:slcan:/dev/ttyACM0, can:socketcan:can0, can:virtual:bench)"
     )
 
@@ -149,7 +149,7 @@ def parse_link_url(url: str) -> LinkUrl:
     elif kind is LinkKind.CAN_SLCAN:
         from echodrive.firmware_bridge.codec.slcan import SLCAN_BITRATES
 
-        baud = _int_option(url, options, "baud", DEFAULT_BAUD)
+        baud = _int_option(url, options, "baud", SLCAN_TTY_BAUD)
         bitrate = _int_option(url, options, "bitrate", DEFAULT_BITRATE)
         if bitrate not in SLCAN_BITRATES.values():
             rates = ", ".join(str(r) for r in sorted(SLCAN_BITRATES.values()))

@@ -25,7 +25,7 @@ from echodrive.firmware_bridge.host import (
     ("url", "kind", "interface", "channel", "baud", "bitrate", "settle_s"),
     [
         ("serial:/dev/ttyUSB0?baud=115200", LinkKind.SERIAL, None, "/dev/ttyUSB0", 115200, None, 0),
-        ("serial:/dev/ttyUSB0", LinkKind.SERIAL, None, "/dev/ttyUSB0", 115200, None, 0),
+        ("serial:/dev/ttyUSB0", LinkKind.SERIAL, None, "/dev/ttyUSB0", 250000, None, 0),
         (
             "serial:/dev/ttyAMA0?baud=1000000&settle_s=2",
             LinkKind.SERIAL,
@@ -35,7 +35,7 @@ from echodrive.firmware_bridge.host import (
             None,
             2.0,
         ),
-        ("serial:loop://", LinkKind.SERIAL, None, "loop://", 115200, None, 0),
+        ("serial:loop://", LinkKind.SERIAL, None, "loop://", 250000, None, 0),
         (
             "can:slcan:/dev/ttyACM0",
             LinkKind.CAN_SLCAN,

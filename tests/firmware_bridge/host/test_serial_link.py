@@ -202,3 +202,54 @@ def test_send_rejects_bad_messages_and_timeouts(pty_pair):
             link.recv(timeout=-1)
         assert not link.closed  # bad input does not kill the link
         assert link.counters.frames_sent == 0
+
+
+# -- arming the device --------------------------------------------------------------------
+
+
+def _status(watchdog: int, reset_cause: int = 1) -> bytes:
+    return encode(DeviceStatus(0x0200, 0, watchdog, 0, 0, 0, reset_cause=reset_cause))
+
+
+def _stops(decoder: FrameDecoder, master: int) -> list[MotorCommand]:
+    """The STOPs the host wrote so far (read from the device's side)."""
+    time.sleep(0.05)
+    data = os.read(master, 4096) if select.select([master], [], [], 0.2)[0] else b""
+    return [m for m in decoder.feed(data) if isinstance(m, MotorCommand) and m.action == 1]
+
+
+def test_arm_sends_stop_again_while_the_device_boots_and_records_a_later_reset(pty_pair, caplog):
+    master, path = pty_pair
+    decoder = FrameDecoder()
+    with open_link(f"serial:{path}") as link:
+        link.arm()
+        assert len(_stops(decoder, master)) == 1  # the first thing the host sends
+        # A greeting sent before the STOP arrived says DISARMED: no hurry yet.
+        os.write(master, _status(3))
+        assert link.recv(timeout=0.2) is None and _stops(decoder, master) == []
+        # Sweeping while still DISARMED: that STOP came while it was booting; again.
+        os.write(master, encode(sensor_frame(4)))
+        assert link.recv(timeout=2.0) == sensor_frame(4)
+        (again,) = _stops(decoder, master)
+        assert again.answers_seq == 4
+        os.write(master, _status(0) + encode(sensor_frame(5)))  # ARMED: done
+        assert link.recv(timeout=2.0) is not None
+        assert _stops(decoder, master) == [] and link.take_device_resets() == []
+        # DISARMED again with a watchdog reset: unasked, recorded once, logged, not re-armed.
+        with caplog.at_level("WARNING"):
+            os.write(master, _status(3, 8) + encode(sensor_frame(0)) + _status(3, 8))
+            assert link.recv(timeout=2.0) is not None
+            link.recv(timeout=0.2)
+        (reset,) = link.take_device_resets()
+        assert reset.cause_names == "watchdog" and reset.at_s > 0
+        assert link.take_device_resets() == []
+        assert _stops(decoder, master) == []
+        assert "the device reset (watchdog)" in caplog.text
+
+
+def test_a_link_that_never_armed_reports_no_resets(pty_pair):
+    master, path = pty_pair
+    with open_link(f"serial:{path}") as link:
+        os.write(master, _status(0) + _status(3, 8) + encode(sensor_frame(1)))
+        assert link.recv(timeout=2.0) is not None
+        assert link.take_device_resets() == []
