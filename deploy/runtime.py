@@ -34,7 +34,7 @@ from echodrive.deploy.safety import Reconnector, Watchdog
 from echodrive.deploy.stats import RunStats
 from echodrive.deploy.telemetry import TelemetryWriter
 from echodrive.errors import LinkError
-from echodrive.firmware_bridge.fields import MM_TO_M, NO_ECHO_BIT
+from echodrive.firmware_bridge.fields import HELD_BIT, MM_TO_M, NO_ECHO_BIT
 from echodrive.firmware_bridge.host import Link
 from echodrive.firmware_bridge.messages import NO_ECHO_MM, MotorCommand, SensorFrame
 from echodrive.layout import NO_ECHO_M, NUM_SENSORS, Action
@@ -53,24 +53,29 @@ class FrameFault(enum.IntEnum):
     NO_ECHO_MISMATCH = 4  # status says no echo but the range is a number
 
 
+_ACCEPTED_BITS = NO_ECHO_BIT | HELD_BIT
+
+
 def frame_ranges_m(frame: SensorFrame, out: np.ndarray) -> FrameFault | None:
     """Validate ``frame`` and write its ranges into ``out`` [m], float32 ``(7,)``.
 
     The conversion is exactly the simulator's: ``float32(mm / 1000.0)``, and
     NO_ECHO_MM -> ``NO_ECHO_M``, so a policy sees bit-identical inputs on the
     car and in simulation. Only the NO_ECHO status bit (with the no-echo
-    value) is acceptable: STUCK, TIMEOUT, STALE or unknown bits mean a broken
-    sensor the policy must not drive on. Returns the fault, or None for a
-    valid frame (``out`` is only meaningful then).
+    value) and HELD (a missed ping: the sensor's last good reading, which the
+    device repeats for a bounded number of sweeps) are acceptable: STUCK,
+    TIMEOUT, STALE or unknown bits mean a broken sensor the policy must not
+    drive on. Returns the fault, or None for a valid frame (``out`` is only
+    meaningful then).
     """
     ranges, status = frame.ranges_mm, frame.status
     if len(ranges) != NUM_SENSORS or len(status) != NUM_SENSORS:
         return FrameFault.COUNT
     if any(status):
         for mm, bits in zip(ranges, status, strict=True):
-            if bits & ~NO_ECHO_BIT:
+            if bits & ~_ACCEPTED_BITS:
                 return FrameFault.STATUS
-            if bits and mm != NO_ECHO_MM:
+            if bits & NO_ECHO_BIT and mm != NO_ECHO_MM:
                 return FrameFault.NO_ECHO_MISMATCH
     try:
         out[:] = [MM_TO_M[mm] for mm in ranges]  # float64 -> float32 rounds as np.float32()
@@ -158,10 +163,8 @@ class ControlLoop:
             self.reconnector.lost(0.0, str(exc), at_start=True)
         else:
             self._t0 = time.monotonic()
+            self._arm(self._link)
         self.stats.reset_window(0.0)
-        # No STOP here: the motors are stopped until the first command (the
-        # device's own watchdog sees to that), and a command answering a frame
-        # we never saw could be taken by a lockstep device as that frame's answer.
 
     def close(self) -> None:
         """Send STOP (if the link is up), fold in its counters and close it; idempotent."""
@@ -195,6 +198,7 @@ class ControlLoop:
                     self._try_reconnect(stop)
                 else:
                     self._cycle(self._link)
+                    self._note_device_resets()
                 self._maybe_log_status()
         except BaseException:
             if self._link is not None:
@@ -297,6 +301,22 @@ class ControlLoop:
             self._check_watchdog(self.now_s())
             return
         self._link = self.reconnector.attempt(self.now_s)
+        if self._link is not None:
+            self._arm(self._link)
+
+    def _arm(self, link: Link) -> None:
+        """A link just opened: arm the device, a STOP before anything else (Link.arm)."""
+        try:
+            link.arm(self._answer_seq)
+        except LinkError as exc:
+            self._on_link_lost(str(exc))
+            return
+        self.stats.stops_sent += 1
+
+    def _note_device_resets(self) -> None:
+        """A reset the host did not ask for leaves the device disarmed: tell the telemetry."""
+        for reset in self._link.take_device_resets() if self._link is not None else ():
+            self._event("device_reset", cause=reset.cause_names, link_s=reset.at_s)
 
     # -- reporting -----------------------------------------------------------
 

@@ -78,7 +78,8 @@ def test_fault_free_steps_lose_no_exchange_and_trip_no_watchdog(
     assert (f["lost_exchanges"], f["sensor_lost"], f["sensor_corrupt_detected"]) == (0, 0, 0)
     assert (s["watchdog_trips_host"], s["watchdog_trips_device"]) == (0, 0)
     emu = json.loads((tmp_path / "emulator_summary.json").read_text())["frames"]
-    assert emu["commands_received"] == emu["commands_applied"] == steps + 1  # the exit STOP
+    # The answers, the STOP that arms the device and the exit STOP.
+    assert emu["commands_received"] == emu["commands_applied"] == steps + 2
     assert (emu["world_steps"], emu["stale_commands"]) == (steps, 0)
 
 

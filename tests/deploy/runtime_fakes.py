@@ -17,7 +17,7 @@ from echodrive.deploy.carconfig import CarConfig, RuntimeTiming
 from echodrive.deploy.runtime import ControlLoop, RunLimits
 from echodrive.errors import LinkError
 from echodrive.firmware_bridge.fields import NO_ECHO_BIT
-from echodrive.firmware_bridge.host import LinkCounters
+from echodrive.firmware_bridge.host import DeviceReset, LinkCounters
 from echodrive.firmware_bridge.messages import NO_ECHO_MM, MotorCommand, SensorFrame
 from echodrive.layout import Action
 
@@ -58,7 +58,8 @@ class FakePolicy:
 
 
 class FakeLink:
-    """Plays a script: frames, ``("silence", s)`` (recv times out) or ``("lost",)`` (LinkError).
+    """Plays a script: frames, ``("silence", s)`` (recv times out), ``("lost",)``
+    (LinkError) or ``("reset", cause)`` (the device reset after it was armed).
 
     It has the parts of :class:`~echodrive.firmware_bridge.host.Link` the loop
     uses; its counters say two CRC errors, so sums over links can be checked.
@@ -71,6 +72,7 @@ class FakeLink:
         self.counters = LinkCounters(crc_errors=2)
         self.last_status = None
         self._silent_until = 0.0
+        self._resets: list[DeviceReset] = []
 
     def recv(self, timeout: float):
         assert timeout > 0
@@ -87,12 +89,23 @@ class FakeLink:
         if item[0] == "silence":
             self._silent_until = now + item[1]
             return None
+        if item[0] == "reset":
+            self._resets.append(DeviceReset(at_s=1.5, cause=item[1]))
+            return None
         raise LinkError("port vanished")
 
     def send(self, message) -> None:
         if self.closed:
             raise LinkError("closed")
         self.sent.append((time.monotonic(), message))
+
+    def arm(self, answers_seq: int) -> None:
+        """The device's arming STOP, sent as Link.arm sends it."""
+        self.send(MotorCommand(int(Action.STOP), 0, 0, answers_seq=answers_seq))
+
+    def take_device_resets(self) -> list[DeviceReset]:
+        resets, self._resets = self._resets, []
+        return resets
 
     def close(self) -> None:
         self.closed = True

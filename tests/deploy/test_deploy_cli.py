@@ -137,8 +137,9 @@ def test_normal_run_over_can_virtual_in_process(synthetic_table):
             assert loop.run(threading.Event(), RunLimits(max_steps=200)) is StopReason.MAX_STEPS
     finally:
         emu_summary = emu.stop()
-    # 200 steps, then the STOP on exit, which the device applies whatever its sequence number
-    assert emu_summary["frames"]["commands_applied"] == 201
+    # The STOP that arms the device, 200 steps, then the STOP on exit, which the
+    # device applies whatever its sequence number
+    assert emu_summary["frames"]["commands_applied"] == 202
     # (Watchdog trips are not asserted: on a loaded box the two threads share one GIL.)
     assert loop.stats.frames_invalid == 0 and loop.stats.frames_lost == 0
 

@@ -17,7 +17,7 @@ from echodrive.deploy.carconfig import CarConfig, MotorConfig
 from echodrive.deploy.runtime import ControlLoop, FrameFault, RunLimits, StopReason, frame_ranges_m
 from echodrive.deploy.telemetry import TelemetryWriter, read_telemetry
 from echodrive.deploy.telemetry_report import summarize
-from echodrive.firmware_bridge.messages import NO_ECHO_MM, SensorFrame, SensorStatus
+from echodrive.firmware_bridge.messages import NO_ECHO_MM, ResetCause, SensorFrame, SensorStatus
 from echodrive.layout import NO_ECHO_M, Action
 
 
@@ -39,10 +39,30 @@ def test_conversion_is_the_simulators_float32_of_centimetres():
         ((1000,) * 7, (int(SensorStatus.TIMEOUT),) + (0,) * 6, FrameFault.STATUS),
         ((1000,) * 7, (0x40,) + (0,) * 6, FrameFault.STATUS),
         ((1000,) * 7, (int(SensorStatus.NO_ECHO),) + (0,) * 6, FrameFault.NO_ECHO_MISMATCH),
+        (
+            (1000,) * 7,
+            (int(SensorStatus.NO_ECHO | SensorStatus.HELD),) + (0,) * 6,
+            FrameFault.NO_ECHO_MISMATCH,
+        ),
+        (
+            (1000,) * 7,
+            (int(SensorStatus.TIMEOUT | SensorStatus.HELD),) + (0,) * 6,
+            FrameFault.STATUS,
+        ),
     ],
 )
 def test_invalid_frames_are_classified(ranges, status, fault):
     assert frame_ranges_m(SensorFrame(ranges, status, 0, 0), np.zeros(7, np.float32)) is fault
+
+
+def test_held_readings_are_valid_readings():
+    """HELD: the device repeated a sensor's last good reading for a missed ping (a
+    bounded number of sweeps); the policy drives on it, no echo included."""
+    out = np.zeros(7, dtype=np.float32)
+    held = int(SensorStatus.HELD)
+    f = SensorFrame((500,) * 6 + (NO_ECHO_MM,), (held,) * 6 + (held | 1,), 0, 0)
+    assert frame_ranges_m(f, out) is None
+    assert out[0] == np.float32(0.5) and out[6] == np.float32(NO_ECHO_M)
 
 
 def test_each_command_answers_its_frame_with_the_cars_trimmed_inverted_duty():
@@ -52,8 +72,9 @@ def test_each_command_answers_its_frame_with_the_cars_trimmed_inverted_duty():
     loop, reason, _ = run_loop(port, car, limits=RunLimits(max_steps=300))
     assert reason is StopReason.MAX_STEPS
     cmds = port.commands()
-    assert len(cmds) == 301
-    drive = cmds[:300]
+    assert len(cmds) == 302
+    assert cmds[0].action == Action.STOP  # the device is armed before anything else
+    drive = cmds[1:301]
     assert [c.answers_seq for c in drive] == [i % 256 for i in range(1, 301)]
     for i, c in enumerate(drive, start=1):
         want = Action.LEFT if i % 3 == 0 else Action.FORWARD
@@ -112,6 +133,16 @@ def test_stop_event_ends_the_run_and_close_stops_the_motors():
     assert port.commands()[-1].action == Action.STOP
     assert port.links[0].closed
     loop.close()  # idempotent
+
+
+def test_a_device_reset_nobody_asked_for_is_a_telemetry_event(tmp_path):
+    path = tmp_path / "t.jsonl"
+    port = FakePort([frame(1), ("reset", int(ResetCause.WATCHDOG)), frame(2)])
+    with TelemetryWriter(path, {"model": "fake"}) as tel:
+        run_loop(port, limits=RunLimits(max_steps=2), tel=tel)
+    events = [e for e in read_telemetry(path).runs[0].events if e["kind"] == "device_reset"]
+    assert [(e["cause"], e["link_s"]) for e in events] == [("watchdog", 1.5)]
+    assert port.commands()[0].action == Action.STOP  # armed on connect, before anything
 
 
 def test_telemetry_records_every_cycle_and_the_watchdog(tmp_path):
