@@ -59,6 +59,7 @@ def _answer_every_sweep(url: str, sweeps: int, ready: threading.Event, errors: l
     left, right = DEFAULT_DUTY_PERMILLE[Action.FORWARD]
     try:
         with open_link(url) as link:
+            link.arm()  # as the runtime does: the device obeys no motion before a STOP
             ready.set()
             answered = 0
             while answered < sweeps:
@@ -99,6 +100,8 @@ def measure_loop(fil_build, steps: int) -> dict[str, float]:
         "fil_sim_to_wall": round(f["world_steps"] * PERIOD_S / wall_s, 2),
         "fil_lost_exchanges": f["lost_exchanges"],
         "fil_sensor_frames_heard": f["sensor_frames_sent"],
+        # The host armed the device and the motors followed it (DISARMED would be 3).
+        "fil_device_armed": (summary["firmware"]["last_status"] or {}).get("watchdog") == 0,
     }
 
 
@@ -119,7 +122,8 @@ def measure_avr(fil_build, periods: int) -> dict[str, float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Print the JSON report; exit 1 if the image misses its size goals or the loop lost a step."""
+    """Print the JSON report; exit 1 if the image misses its size goals, the loop lost a
+    step, or the device was not armed (it would have ignored every command)."""
     from echodrive.errors import ConfigError
     from echodrive.firmware_bridge.device.fil_build import build
 
@@ -141,4 +145,4 @@ def run(args: argparse.Namespace) -> int:
     result.update(total_s=round(time.perf_counter() - started, 2), elf=str(fil_build.elf))
     print(json.dumps(result, indent=None if args.json else 2))
     ok = size["flash_bytes"] <= FLASH_GOAL and size["ram_bytes"] <= RAM_GOAL
-    return 0 if ok and result["fil_lost_exchanges"] == 0 else 1
+    return 0 if ok and result["fil_lost_exchanges"] == 0 and result["fil_device_armed"] else 1

@@ -185,7 +185,10 @@ def test_frame_sizes() -> None:
         (DeviceStatus(0x0103, 0x10, 0, 0, 0, 0), r"fault_flags=0x0010 has bits outside"),
         (DeviceStatus(0x0103, 0, 4, 0, 0, 0), r"watchdog=4 is not a WatchdogState"),
         (DeviceStatus(1, 0, 0, 0, 0, 0, reset_cause=0x10), r"reset_cause=0x10 has bits outside"),
-        (DeviceStatus(1, 0, 0, 0, 0, 0, max_held_sweeps=16), r"max_held_sweeps=16 is outside 0..15"),
+        (
+            DeviceStatus(1, 0, 0, 0, 0, 0, max_held_sweeps=16),
+            r"max_held_sweeps=16 is outside 0..15",
+        ),
         (DeviceStatus(1, 0, 0, 0, 0, 0, unknown_motions=256), r"unknown_motions=256 is outside"),
         (DeviceStatus(0x10000, 0, 0, 0, 0, 0), r"firmware_version=65536 is outside 0..65535"),
         (DeviceStatus(1, 0, 0, -1, 0, 0), r"crc_errors=-1 is outside"),

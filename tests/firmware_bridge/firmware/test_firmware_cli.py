@@ -42,4 +42,5 @@ def test_bench_firmware_reports_size_and_loop_speed_as_json(tmp_path) -> None:
     assert 0 < r["flash_bytes"] <= r["flash_goal_bytes"] == 8192
     assert 0 < r["ram_bytes"] <= r["ram_goal_bytes"] == 1024
     assert r["fil_steps"] == r["fil_sensor_frames_heard"] == 30 and r["fil_lost_exchanges"] == 0
+    assert r["fil_device_armed"] is True
     assert r["fil_steps_per_s"] > 0 and r["fil_sim_to_wall"] > 0 and r["avr_only_sim_to_wall"] > 0
