@@ -73,6 +73,7 @@ class FakeLink:
         self.last_status = None
         self._silent_until = 0.0
         self._resets: list[DeviceReset] = []
+        self.arming: list[MotorCommand] = []  # what arm() sent
 
     def recv(self, timeout: float):
         assert timeout > 0
@@ -101,7 +102,9 @@ class FakeLink:
 
     def arm(self, answers_seq: int) -> None:
         """The device's arming STOP, sent as Link.arm sends it."""
-        self.send(MotorCommand(int(Action.STOP), 0, 0, answers_seq=answers_seq))
+        stop = MotorCommand(int(Action.STOP), 0, 0, answers_seq=answers_seq)
+        self.send(stop)
+        self.arming.append(stop)
 
     def take_device_resets(self) -> list[DeviceReset]:
         resets, self._resets = self._resets, []
@@ -146,6 +149,11 @@ class FakePort:
 
     def commands(self) -> list[MotorCommand]:
         return [m for _, m in self.sent]
+
+    def drive_commands(self) -> list[MotorCommand]:
+        """The commands without each link's arming STOP."""
+        arming = {id(m) for link in self.links for m in link.arming}
+        return [m for _, m in self.sent if id(m) not in arming]
 
 
 FAST_CAR = CarConfig(timing=FAST)

@@ -181,7 +181,7 @@ def _recovering_run(script, steps, tel=None):
                        recovery=RECOVERY)  # fmt: skip
     with loop:
         reason = loop.run(threading.Event(), RunLimits(max_steps=steps))
-    return loop, reason, [c for c in port.commands()[:steps]]
+    return loop, reason, port.drive_commands()[:steps]
 
 
 def test_a_blocked_car_spins_after_a_second_and_hands_back_when_clear(tmp_path):
