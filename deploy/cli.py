@@ -53,7 +53,8 @@ def register(subparsers) -> None:
         "run",
         help="drive the car: sensor frames in, policy, motor commands out",
         description="Run an exported policy against the microcontroller link until "
-        "SIGINT/SIGTERM (or --max-steps / --duration). Motors get STOP on every exit path. "
+        "SIGINT, SIGTERM, SIGHUP, SIGQUIT or SIGPIPE (or --max-steps / --duration). Motors get "
+        "STOP on every exit path; SIGUSR1 reopens the --telemetry file (after logrotate). "
         "Exit 0 on a requested stop, 2 on bad input (model, config, link URL, a port that "
         "cannot be opened), 1 on an unexpected error. docs/runtime.md has the details.",
     )
@@ -74,7 +75,9 @@ def register(subparsers) -> None:
         help="if the port or CAN interface is not there yet (or busy), keep retrying with "
         "backoff instead of exiting 2, as after losing it while driving (the service does this)",
     )
-    run.add_argument("--config", help="car config TOML (default: built-in defaults)")
+    run.add_argument(
+        "--config", help="car config TOML (default, and with an empty value: built-in defaults)"
+    )
     run.add_argument("--telemetry", help="append per-cycle JSON-lines records to this file")
     run.add_argument("--max-steps", type=_positive_int, help="stop after N commands")
     run.add_argument("--duration", type=_positive_float, help="stop after S seconds")
@@ -114,15 +117,47 @@ def _print_help(parser: argparse.ArgumentParser) -> int:
     return 2
 
 
+#: Signals that end a run as a requested stop (STOP, the telemetry's ``end``
+#: record, the summary, exit 0): SIGINT is Ctrl-C and SIGTERM systemd's stop;
+#: SIGHUP comes when the terminal of a run by hand goes (an SSH session that
+#: drops), SIGQUIT from Ctrl-\, SIGPIPE when whoever reads our output has gone
+#: (Python ignores it by default, so a closed pipe would otherwise go unnoticed).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT, signal.SIGPIPE)
+
+
+class StopRequest(threading.Event):
+    """The run's stop flag, set by a signal handler; remembers the first signal's name.
+
+    SIGUSR1 asks the run's telemetry writer to reopen its path (after logrotate
+    moved the file); without a writer it is ignored, never the default's exit.
+    """
+
+    signal_name: str | None = None
+    telemetry = None  # the run's TelemetryWriter, once open
+
+    def on_reopen(self, _signum: int, _frame) -> None:
+        if self.telemetry is not None:
+            self.telemetry.request_reopen()
+
+    def on_signal(self, signum: int, _frame) -> None:
+        name = signal.Signals(signum).name
+        if not self.is_set():
+            self.signal_name = name
+            log.info("%s received: stopping", name)
+        self.set()
+
+
 def run_command(args: argparse.Namespace) -> int:
     """Load config and model, open the link, drive; exit 0 on stop, 1 on a crash."""
-    stop = threading.Event()
+    import contextlib
+    import faulthandler
 
-    def _on_signal(signum: int, _frame) -> None:
-        log.info("%s received: stopping", signal.Signals(signum).name)
-        stop.set()
-
-    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    # A hang that systemd's watchdog ends (SIGABRT) leaves every thread's stack in the journal.
+    with contextlib.suppress(ValueError, OSError):  # a stderr with no file descriptor
+        faulthandler.enable()
+    stop = StopRequest()
+    previous = {s: signal.signal(s, stop.on_signal) for s in STOP_SIGNALS}
+    previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, stop.on_reopen)
     try:
         return _drive(args, stop)
     finally:
@@ -130,16 +165,19 @@ def run_command(args: argparse.Namespace) -> int:
             signal.signal(signum, handler)
 
 
-def _drive(args: argparse.Namespace, stop: threading.Event) -> int:
+def _drive(args: argparse.Namespace, stop: StopRequest) -> int:
     from echodrive.atomic import write_json_atomic
     from echodrive.deploy.carconfig import load_car_config
     from echodrive.deploy.linkcheck import open_car_link
     from echodrive.deploy.policy import load_policy
     from echodrive.deploy.runtime import ControlLoop, RunLimits, StopReason
+    from echodrive.deploy.sdnotify import ServiceNotifier
     from echodrive.errors import ConfigError
     from echodrive.firmware_bridge.host import parse_link_url
 
     t_start = time.monotonic()
+    # systemd passes an unset ${ECHODRIVE_CONFIG} as one empty argument: that is no config.
+    args.config = args.config or None
     _check_visible_to_service(args)
     car = load_car_config(args.config)
     parse_link_url(args.link)  # a bad URL is reported before anything else happens
@@ -148,8 +186,16 @@ def _drive(args: argparse.Namespace, stop: threading.Event) -> int:
     policy = load_policy(args.model, expected_layout=car.expected_layout())
     recovery = _recovery(args, car, policy)
     telemetry = _open_telemetry(args, car, policy.kind, recovery) if args.telemetry else None
+    stop.telemetry = telemetry
+    notifier = ServiceNotifier.from_environment()
     loop = ControlLoop(
-        policy, args.link, car, open_car_link, telemetry=telemetry, recovery=recovery
+        policy,
+        args.link,
+        car,
+        open_car_link,
+        telemetry=telemetry,
+        recovery=recovery,
+        liveness=None if notifier is None else lambda up: notifier.alive(up, args.link),
     )
     try:
         # A LinkError (no port, busy, permission) exits 2 with nothing driven; with
@@ -169,8 +215,13 @@ def _drive(args: argparse.Namespace, stop: threading.Event) -> int:
         log.critical("unexpected error, motors commanded STOP: %s", error, exc_info=True)
     finally:
         loop.close()  # STOP first, whatever happened
+        if notifier is not None:
+            notifier.stopping(reason.name.lower())
+            notifier.close()
         summary = loop.summary(reason, error=error)
-        summary.update(start_s=start_s, ready_monotonic_s=t_start + start_s)
+        summary.update(
+            start_s=start_s, ready_monotonic_s=t_start + start_s, stop_signal=stop.signal_name
+        )
         _finish_files(args, telemetry, summary, write_json_atomic)
     log.info(
         "stopped (%s): %d cycles, %d frames lost, %d invalid, %d watchdog trips, %d reconnects",
@@ -293,7 +344,7 @@ def summarize_command(args: argparse.Namespace) -> int:
     import json
 
     from echodrive.deploy.telemetry import read_telemetry
-    from echodrive.deploy.telemetry_report import plot_telemetry, summarize
+    from echodrive.deploy.telemetry_report import plot_telemetry, summarize, summary_text
     from echodrive.errors import ConfigError
 
     tel = read_telemetry(args.file)
@@ -308,54 +359,10 @@ def summarize_command(args: argparse.Namespace) -> int:
         print(json.dumps(out, indent=2))
     else:
         for r, s in zip(runs, summaries, strict=True):
-            print(_summary_text(tel.path, r.header, s))
+            print(summary_text(tel.path, r.header, s))
         if tel.torn_lines:
             print(f"note: {tel.torn_lines} incomplete record(s) (power cut or crash) skipped")
     if args.plot:
         plot_telemetry(runs[-1], args.plot)
         print(f"plot written to {args.plot}")
     return 0
-
-
-def _run_title(header: dict) -> str:
-    """Which model drove on which link with which car config, from a run's header."""
-    from echodrive.deploy.telemetry import CONTINUED_KEY
-
-    if header.get(CONTINUED_KEY):
-        return "a run whose header is in an earlier (rotated) file"
-    car = repr(header.get("car", "?"))
-    if "car_config" in header:
-        config = header["car_config"]
-        car += f" from {config}" if config else " (built-in config)"
-    part = f", part {header['part']}" if header.get("part", 1) > 1 else ""
-    return f"model {header.get('model', '?')} on {header.get('link', '?')}, car {car}{part}"
-
-
-def _summary_text(path, header: dict, s) -> str:
-    """The human-readable block of one run."""
-
-    def us(x: float | None) -> str:
-        return "n/a" if x is None else f"{x:.0f}"
-
-    total = max(1, s.cycles)
-    actions = "  ".join(f"{k} {100.0 * v / total:.1f}%" for k, v in s.action_counts.items())
-    lines = [
-        f"{path}: {_run_title(header)}",
-        f"  cycles           {s.cycles} in {s.duration_s:.2f} s ({s.cycle_rate_hz:.1f} Hz)",
-        f"  latency          p50 {us(s.latency_us_p50)} us, p99 {us(s.latency_us_p99)} us, "
-        f"max {us(s.latency_us_max)} us (frame received -> command sent)",
-        f"  frames missing   {s.frames_missing} (outside outages), invalid {s.invalid_frames}",
-        f"  watchdog trips   {s.watchdog_trips} (stopped {s.watchdog_stopped_s:.2f} s)",
-        f"  reconnects       {s.reconnects}",
-        f"  actions          {actions}",
-        "  closest reading  "
-        + ("n/a" if s.min_range_m is None else f"{s.min_range_m:.2f} m")
-        + f", no echo in {100.0 * s.no_echo_fraction:.1f}% of readings",
-    ]
-    if s.end is not None:
-        lines.append(
-            f"  runtime counters frames received {s.end.get('frames_received')}, "
-            f"lost {s.end.get('frames_lost')}, crc errors {s.end.get('crc_errors')}, "
-            f"stop reason {s.end.get('stop_reason')}"
-        )
-    return "\n".join(lines)

@@ -31,7 +31,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from echodrive.deploy.carconfig import CarConfig
-from echodrive.deploy.linkcheck import is_transient
+from echodrive.deploy.linkcheck import is_transient, noise_advice
 from echodrive.deploy.recovery import Recovery, RecoveryConfig
 from echodrive.deploy.safety import Reconnector, Watchdog
 from echodrive.deploy.stats import RunStats
@@ -125,6 +125,9 @@ class ControlLoop:
             on the car, a fake in unit tests.
         telemetry: optional per-cycle record writer.
         recovery: the recovery's settings; None drives with the policy alone.
+        liveness: called once per loop iteration with whether the link is up
+            (systemd's watchdog pings, :mod:`echodrive.deploy.sdnotify`); a
+            loop that hangs stops calling it.
     """
 
     def __init__(
@@ -136,8 +139,10 @@ class ControlLoop:
         *,
         telemetry: TelemetryWriter | None = None,
         recovery: RecoveryConfig | None = None,
+        liveness: Callable[[bool], None] | None = None,
     ) -> None:
         self._policy = policy
+        self._liveness = liveness
         self._url = link_url
         self._timing = car.timing
         self._duty = car.wire_duty_permille
@@ -159,13 +164,14 @@ class ControlLoop:
 
         A LinkError here is the user's to fix (exit 2), unless ``wait`` is set
         and waiting may fix it (:func:`~echodrive.deploy.linkcheck.is_transient`:
-        no port yet, can0 down, busy): then :meth:`run` retries it with the
-        reconnect backoff, as for a port that vanished while driving.
+        no port yet, can0 down, busy, a stale device cgroup): then :meth:`run`
+        retries it with the reconnect backoff, as for a port that vanished while
+        driving.
         """
         try:
             self._link = self._open_link(self._url)
         except LinkError as exc:
-            if not (wait and is_transient(exc)):
+            if not (wait and is_transient(exc, self._url)):
                 raise
             self._t0 = time.monotonic()
             self.reconnector.lost(0.0, str(exc), at_start=True)
@@ -202,6 +208,8 @@ class ControlLoop:
                 reason = self._limit_reached(stop, limits)
                 if reason is not None:
                     return reason
+                if self._liveness is not None:
+                    self._liveness(self._link is not None)
                 if self._link is None:
                     self._try_reconnect(stop)
                 else:
@@ -369,9 +377,13 @@ class ControlLoop:
             return
         counters = self.stats.link_counters(self._link)
         trips, reconnects = len(self.watchdog.trips), len(self.reconnector.history)
-        log.info("%s", self.stats.status_line(now_s, counters, trips, reconnects))
-        if self.watchdog.last_valid_s is None:
-            log.warning("no valid sensor frame yet after %.1f s on %s", now_s, self._url)
+        line, noise_only = self.stats.status_line(now_s, counters, trips, reconnects)
+        if noise_only:
+            log.warning("%s: %s", line, noise_advice(self._url))
+        else:
+            log.info("%s", line)
+            if self.watchdog.last_valid_s is None:
+                log.warning("no valid sensor frame yet after %.1f s on %s", now_s, self._url)
 
     def summary(self, reason: StopReason, *, error: str | None = None) -> dict:
         """The run's figures as a JSON-ready dict (written by ``--summary``)."""

@@ -42,6 +42,7 @@ class FakePolicy:
     """Turns LEFT when the front reads under 1 m, else FORWARD; can be told to crash."""
 
     kind = "fake"
+    recovery = None  # a model exported without recovery settings
 
     def __init__(self) -> None:
         self.seen: list[np.ndarray] = []
