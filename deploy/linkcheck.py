@@ -26,6 +26,7 @@ from pathlib import Path
 from echodrive.errors import ConfigError, LinkError
 from echodrive.firmware_bridge.host import Link, LinkUrl, open_link, parse_link_url
 from echodrive.firmware_bridge.host.access import port_access
+from echodrive.firmware_bridge.messages import PROTOCOL_VERSION
 from echodrive.firmware_bridge.wire import DEFAULT_BAUD, DEFAULT_BITRATE, LinkKind
 
 SYS_CLASS_NET = Path("/sys/class/net")
@@ -149,7 +150,8 @@ def noise_advice(url: str | LinkUrl) -> str:
         return (
             f"is {parsed.channel} the microcontroller's port, and {parsed.baud} baud its "
             f"firmware's rate (echodrive's firmware: {DEFAULT_BAUD}; ?baud=N in --link)? "
-            "Another device's port, or a wrong baud rate, looks like this"
+            "Another device's port, a wrong baud rate, or firmware of another protocol "
+            f"version (this host's: {PROTOCOL_VERSION}; reflash it) looks like this"
         )
     if parsed.kind is LinkKind.CAN_SLCAN:
         return (

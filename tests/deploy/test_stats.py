@@ -14,7 +14,7 @@ from runtime_fakes import FakeLink, FakePolicy, FakePort, frame, run_loop
 from echodrive.deploy.carconfig import CarConfig, RuntimeTiming
 from echodrive.deploy.runtime import ControlLoop, RunLimits, StopReason
 from echodrive.deploy.stats import LATENCY_MAX_US, LatencyHistogram, RunStats, add_counters
-from echodrive.firmware_bridge.host import LinkCounters
+from echodrive.firmware_bridge.host import DEFAULT_BAUD, LinkCounters
 
 
 def test_latency_histogram_gives_nearest_rank_percentiles_in_fixed_memory():
@@ -99,7 +99,8 @@ def test_input_without_a_valid_frame_is_named_a_wrong_port_or_baud(caplog):
         discarded = int(re.search(r"(\d+) bytes discarded", text).group(1))
         framing = int(re.search(r"(\d+) framing errors", text).group(1))
         assert discarded == 40 * framing > 0  # this window's counts, not the run's
-        assert "9600 baud" in text and "115200" in text and "/dev/ttyUSB0" in text
+        assert "9600 baud" in text and f"{DEFAULT_BAUD};" in text and "/dev/ttyUSB0" in text
+        assert "protocol version" in text  # a firmware older than the host
     # The plain "no frame yet" warning is not said beside it: that would read as silence.
     assert not any("no valid sensor frame yet" in r.getMessage() for r in caplog.records)
 
