@@ -17,7 +17,7 @@ from echodrive.deploy.carconfig import CarConfig, RuntimeTiming
 from echodrive.deploy.runtime import ControlLoop, RunLimits
 from echodrive.errors import LinkError
 from echodrive.firmware_bridge.fields import NO_ECHO_BIT
-from echodrive.firmware_bridge.host import LinkCounters
+from echodrive.firmware_bridge.host import DeviceReset, LinkCounters
 from echodrive.firmware_bridge.messages import NO_ECHO_MM, MotorCommand, SensorFrame
 from echodrive.layout import Action
 
@@ -59,7 +59,8 @@ class FakePolicy:
 
 
 class FakeLink:
-    """Plays a script: frames, ``("silence", s)`` (recv times out) or ``("lost",)`` (LinkError).
+    """Plays a script: frames, ``("silence", s)`` (recv times out), ``("lost",)``
+    (LinkError) or ``("reset", cause)`` (the device reset after it was armed).
 
     It has the parts of :class:`~echodrive.firmware_bridge.host.Link` the loop
     uses; its counters say two CRC errors, so sums over links can be checked.
@@ -72,6 +73,8 @@ class FakeLink:
         self.counters = LinkCounters(crc_errors=2)
         self.last_status = None
         self._silent_until = 0.0
+        self._resets: list[DeviceReset] = []
+        self.arming: list[MotorCommand] = []  # what arm() sent
 
     def recv(self, timeout: float):
         assert timeout > 0
@@ -88,12 +91,25 @@ class FakeLink:
         if item[0] == "silence":
             self._silent_until = now + item[1]
             return None
+        if item[0] == "reset":
+            self._resets.append(DeviceReset(at_s=1.5, cause=item[1]))
+            return None
         raise LinkError("port vanished")
 
     def send(self, message) -> None:
         if self.closed:
             raise LinkError("closed")
         self.sent.append((time.monotonic(), message))
+
+    def arm(self, answers_seq: int) -> None:
+        """The device's arming STOP, sent as Link.arm sends it."""
+        stop = MotorCommand(int(Action.STOP), 0, 0, answers_seq=answers_seq)
+        self.send(stop)
+        self.arming.append(stop)
+
+    def take_device_resets(self) -> list[DeviceReset]:
+        resets, self._resets = self._resets, []
+        return resets
 
     def close(self) -> None:
         self.closed = True
@@ -134,6 +150,11 @@ class FakePort:
 
     def commands(self) -> list[MotorCommand]:
         return [m for _, m in self.sent]
+
+    def drive_commands(self) -> list[MotorCommand]:
+        """The commands without each link's arming STOP."""
+        arming = {id(m) for link in self.links for m in link.arming}
+        return [m for _, m in self.sent if id(m) not in arming]
 
 
 FAST_CAR = CarConfig(timing=FAST)
