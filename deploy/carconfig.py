@@ -17,7 +17,7 @@ import sys
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-from echodrive.deploy.recovery import RecoveryConfig
+from echodrive.deploy.recovery_config import RecoveryConfig
 from echodrive.errors import ConfigError
 from echodrive.layout import (
     DEFAULT_MOTION_DUTY_PERMILLE,

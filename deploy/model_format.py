@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from echodrive.deploy.discretize import num_states, validate_edges
-from echodrive.deploy.recovery import RECOVERY_KEY, RecoveryConfig
+from echodrive.deploy.recovery_config import RECOVERY_KEY, RecoveryConfig
 from echodrive.deploy.shield import (
     NUM_ACTIONS,
     check_distances,

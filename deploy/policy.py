@@ -47,7 +47,7 @@ from echodrive.deploy.model_format import (
     read_table,
     shield_of,
 )
-from echodrive.deploy.recovery import recovery_of
+from echodrive.deploy.recovery_config import recovery_of
 from echodrive.deploy.shield import (
     allowed_actions,
     allowed_one,

@@ -24,34 +24,44 @@ Spin, BackUp and Wait when a robot's progress fails:
   the shield allows FORWARD, the policy drives again. Handing back at the
   first allowed FORWARD drives block corners into the gaps between the
   sensor cones; the clear fan ahead does not.
+- **Settle.** A motion that would turn a wheel straight from one direction
+  to the other (a spin after a reverse, FORWARD after a spin) is preceded
+  by one period of STOP. Motors are spared the double stall current, and
+  the firmware's reversal dead time never has to act, so the car moves as
+  the simulator's drive model says.
 
 :class:`Recovery` runs any number of cars at once (numpy arrays of one row a
 car): the vector env in training and evaluation, and one car on the Pi. It
 is told each step's readings, the shield's allowed actions and the policy's
-choice, and returns the Motion each car makes. numpy and the layout only:
-on the car's path.
+choice, and returns the Motion each car makes; its settings are a
+:class:`~echodrive.deploy.recovery_config.RecoveryConfig`. numpy and the
+layout only: on the car's path.
 """
 
 from __future__ import annotations
 
 import enum
 import math
-from dataclasses import asdict, dataclass, fields, replace
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
-from echodrive.errors import ConfigError, ModelFormatError
-from echodrive.layout import NUM_SENSORS, RANGE_MAX_M, SENSOR_ANGLES_DEG, Action, Motion
+from echodrive.deploy.recovery_config import RecoveryConfig
+from echodrive.layout import (
+    DEFAULT_MOTION_DUTY_PERMILLE,
+    NUM_SENSORS,
+    SENSOR_ANGLES_DEG,
+    Action,
+    Motion,
+    reverses_a_wheel,
+)
 
 __all__ = [
     "FRONT_SENSORS",
     "Phase",
     "RecoveringPolicy",
     "Recovery",
-    "RecoveryConfig",
     "RecoveryEvent",
-    "recovery_of",
 ]
 
 #: The sensors whose readings say "the way ahead is clear" (-60 .. 60 degrees).
@@ -62,8 +72,11 @@ _LEFT = [i for i, a in enumerate(SENSOR_ANGLES_DEG) if a > 0]
 _BIN_DEG = 5
 _BINS = 360 // _BIN_DEG
 _FORWARD, _STOP = int(Action.FORWARD), int(Action.STOP)
-#: Metadata key of the recovery's settings in an exported model (``deploy/model_format.py``).
-RECOVERY_KEY = "recovery"
+_MOTIONS = len(DEFAULT_MOTION_DUTY_PERMILLE)
+#: [before, after]: the motion pair turns a wheel straight from one direction to the other.
+_REVERSES = np.array(
+    [[reverses_a_wheel(a, b) for b in range(_MOTIONS)] for a in range(_MOTIONS)], dtype=bool
+)
 
 
 class Phase(enum.IntEnum):
@@ -73,96 +86,6 @@ class Phase(enum.IntEnum):
     SPIN = 1
     REVERSE = 2
     WAIT = 3
-
-
-@dataclass(frozen=True)
-class RecoveryConfig:
-    """The recovery's trigger, manoeuvres and hand-back, and the car they move.
-
-    The car's fields (``radius_m``, ``period_s``, ``spin_rate_radps``,
-    ``reverse_speed_mps``, ``beam_width_deg``) come from the model it drives
-    with: the simulator's car in training, the exported model's metadata on
-    the car. The rest can be overridden in the car's config.
-    """
-
-    radius_m: float  # [m] the car as a disc; the sensors sit on its rim
-    period_s: float  # [s] one control period: one sweep of the sensors
-    spin_rate_radps: float  # [rad/s] of SPIN_LEFT and SPIN_RIGHT
-    reverse_speed_mps: float  # [m/s] of REVERSE (magnitude)
-    beam_width_deg: float = 15.0  # [deg] full cone of one sensor
-    blocked_s: float = 1.0  # [s] of only STOP allowed before the car spins
-    idle_s: float = 20.0  # [s] standing with moves allowed before the car spins
-    idle_turn_rad: float = math.pi / 2  # [rad] an idle car turns at least this far
-    clear_m: float = 0.8  # [m] the five front sensors must read beyond this to hand back
-    spin_max_s: float | None = None  # [s] longest spin; None: one full turn
-    reverse_m: float = 0.5  # [m] longest reverse
-    margin_m: float = 0.15  # [m] a reverse keeps this from everything the spin saw
-    wait_s: float = 2.0  # [s] standing still before the next spin when nothing helped
-
-    #: Fields the car's config may override (the rest describe the car itself).
-    TUNABLE = (
-        "blocked_s", "idle_s", "idle_turn_rad", "clear_m", "spin_max_s", "reverse_m", "margin_m",
-        "wait_s",
-    )  # fmt: skip
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if value is None and f.name == "spin_max_s":
-                continue
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-            if not ok or not math.isfinite(value) or value < 0:
-                raise ConfigError(f"recovery.{f.name} must be a number >= 0, got {value!r}")
-        for name in ("radius_m", "period_s", "spin_rate_radps", "reverse_speed_mps"):
-            if getattr(self, name) <= 0:
-                raise ConfigError(f"recovery.{name} must be > 0, got {getattr(self, name)!r}")
-        if self.clear_m >= RANGE_MAX_M:
-            raise ConfigError(f"recovery.clear_m must be below {RANGE_MAX_M} m")
-
-    def steps(self, seconds: float) -> int:
-        """``seconds`` as whole control periods (at least 1)."""
-        return max(1, round(seconds / self.period_s))
-
-    @property
-    def spin_steps(self) -> int:
-        full = 2.0 * math.pi / self.spin_rate_radps
-        return self.steps(full if self.spin_max_s is None else self.spin_max_s)
-
-    def to_json(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_json(cls, data: object, source: str) -> RecoveryConfig:
-        """The config in ``data`` (``to_json``'s dict); ConfigError naming ``source``."""
-        if not isinstance(data, dict):
-            raise ConfigError(f"{source}: recovery must be an object of its settings")
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ConfigError(f"{source}: unknown recovery setting(s) {', '.join(unknown)}")
-        try:
-            return cls(**data)
-        except TypeError as exc:
-            raise ConfigError(f"{source}: recovery: {exc}") from None
-        except ConfigError as exc:
-            raise ConfigError(f"{source}: {exc}") from None
-
-    def overridden(self, **changes: Any) -> RecoveryConfig:
-        """A copy with some :attr:`TUNABLE` settings changed (the car's config)."""
-        bad = sorted(set(changes) - set(self.TUNABLE))
-        if bad:
-            raise ConfigError(f"recovery: {', '.join(bad)} cannot be set; use {self.TUNABLE}")
-        return replace(self, **changes)
-
-
-def recovery_of(metadata: dict[str, Any], path: object) -> RecoveryConfig | None:
-    """The recovery settings a model file brings (None: exported without them)."""
-    if RECOVERY_KEY not in metadata:
-        return None
-    try:
-        return RecoveryConfig.from_json(metadata[RECOVERY_KEY], f"metadata field {RECOVERY_KEY!r}")
-    except ConfigError as exc:
-        raise ModelFormatError(f"{path}: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -196,6 +119,7 @@ class Recovery:
         self.idle = np.zeros(n, dtype=np.int64)  # steps in a row standing with moves allowed
         self.elapsed = np.zeros(n, dtype=np.int64)  # steps in the current manoeuvre
         self.hold = np.zeros(n, dtype=np.int64)  # steps before the recovery may hand back
+        self.last_motion = np.full(n, _STOP, dtype=np.int64)  # the Motion made last step
         self.spin_dir = np.ones(n, dtype=np.int8)  # +1 counter-clockwise (left), -1 right
         self.turned = np.zeros(n)  # [rad] signed turn of the current spin
         self.reversed_once = np.zeros(n, dtype=bool)  # this recovery has backed up already
@@ -237,7 +161,8 @@ class Recovery:
         }
 
     def reset(self, cars: np.ndarray | None = None) -> None:
-        """Forget the recovery state of ``cars`` (all by default); the counters stay."""
+        """Forget the recovery state of ``cars`` (all by default); the counters stay, and so
+        does the last motion made (the motors may still be turning)."""
         rows = np.arange(self.num_cars) if cars is None else np.asarray(cars, dtype=np.int64)
         for car in rows[self.phase[rows] != Phase.OFF].tolist():
             self.events.append(RecoveryEvent(car, "end", Phase.OFF, "reset"))
@@ -265,6 +190,8 @@ class Recovery:
             self.blocked = np.where(only_stop, self.blocked + 1, 0)
             self.idle = np.where(standing, self.idle + 1, 0)
             if (self.blocked < self._blocked_steps).all() and (self.idle < self._idle_steps).all():
+                motion[_REVERSES[self.last_motion, motion]] = Motion.STOP  # settle
+                self.last_motion = motion.copy()
                 return motion
             r = np.asarray(ranges_m, dtype=np.float64)
             self._start(r)
@@ -281,11 +208,15 @@ class Recovery:
         motion[spin] = np.where(self.spin_dir[spin] > 0, Motion.SPIN_LEFT, Motion.SPIN_RIGHT)
         motion[self.phase == Phase.REVERSE] = Motion.REVERSE
         motion[self.phase == Phase.WAIT] = Motion.STOP
+        settle = _REVERSES[self.last_motion, motion]  # a period at rest before a reversal
+        motion[settle] = Motion.STOP
         on = self.phase != Phase.OFF
-        self.elapsed += on
-        self.hold = np.maximum(self.hold - on, 0)
+        self.elapsed += on & ~settle
+        self.hold = np.maximum(self.hold - (on & ~settle), 0)
         self.steps_active += on
-        self.turned[spin] += self.spin_dir[spin] * self._spin_step_rad
+        turning = spin & ~settle
+        self.turned[turning] += self.spin_dir[turning] * self._spin_step_rad
+        self.last_motion = motion.copy()
         return motion
 
     def step_one(self, ranges_m, allowed, action: int) -> int:
@@ -294,9 +225,11 @@ class Recovery:
         A driving car that moves with moves allowed only restarts its counts,
         which needs no arrays; anything else is :meth:`step`.
         """
-        if not self.phase[0] and action != _STOP and (allowed[0] or allowed[2] or allowed[3]):
+        moving = action != _STOP and (allowed[0] or allowed[2] or allowed[3])
+        if moving and not self.phase[0] and self.last_motion[0] < len(Action):
             self.events = []
             self.blocked[0] = self.idle[0] = 0
+            self.last_motion[0] = action
             return action
         return int(self.step(np.array([ranges_m]), np.array([allowed]), np.array([action]))[0])
 

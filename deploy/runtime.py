@@ -32,7 +32,8 @@ import numpy as np
 
 from echodrive.deploy.carconfig import CarConfig
 from echodrive.deploy.linkcheck import is_transient, noise_advice
-from echodrive.deploy.recovery import Recovery, RecoveryConfig
+from echodrive.deploy.recovery import Recovery
+from echodrive.deploy.recovery_config import RecoveryConfig
 from echodrive.deploy.safety import Reconnector, Watchdog
 from echodrive.deploy.stats import RunStats
 from echodrive.deploy.telemetry import TelemetryWriter

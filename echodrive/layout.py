@@ -101,3 +101,15 @@ DEFAULT_MOTION_DUTY_PERMILLE: tuple[tuple[int, int], ...] = (
     (200, -200),  # SPIN_RIGHT
     (-90, -90),  # REVERSE
 )
+
+
+def wheel_signs(motion: int) -> tuple[int, int]:
+    """The signs (-1, 0, 1) of the (left, right) duties of a Motion with a default duty."""
+    left, right = DEFAULT_MOTION_DUTY_PERMILLE[motion]
+    return (left > 0) - (left < 0), (right > 0) - (right < 0)
+
+
+def reverses_a_wheel(before: int, after: int) -> bool:
+    """Whether going from Motion ``before`` to ``after`` turns a wheel from one direction
+    straight to the other (which the firmware slows with a dead time at zero duty)."""
+    return any(a * b < 0 for a, b in zip(wheel_signs(before), wheel_signs(after), strict=True))

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 from echodrive.deploy.discretize import validate_edges
-from echodrive.deploy.recovery import RecoveryConfig
+from echodrive.deploy.recovery_config import RecoveryConfig
 from echodrive.deploy.shield import DEFAULT_SHIELD_MARGIN_M, check_margin_m
 from echodrive.errors import ConfigError
 from echodrive.layout import RANGE_MAX_M

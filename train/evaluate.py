@@ -33,7 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from echodrive.deploy.recovery import RecoveringPolicy, RecoveryConfig
+from echodrive.deploy.recovery import RecoveringPolicy
+from echodrive.deploy.recovery_config import RecoveryConfig
 from echodrive.errors import ConfigError, ModelFormatError
 from echodrive.sim.baselines import BatchPolicy
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from echodrive.deploy.carconfig import CarConfig, MotorConfig, load_car_config
-from echodrive.deploy.recovery import RecoveryConfig
+from echodrive.deploy.recovery_config import RecoveryConfig
 from echodrive.errors import ConfigError
 from echodrive.layout import (
     DEFAULT_MOTION_DUTY_PERMILLE,

@@ -7,15 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from echodrive.deploy.recovery import (
-    RECOVERY_KEY,
-    Phase,
-    Recovery,
-    RecoveryConfig,
-    recovery_of,
-)
+from echodrive.deploy.recovery import Phase, Recovery
+from echodrive.deploy.recovery_config import RECOVERY_KEY, RecoveryConfig, recovery_of
 from echodrive.errors import ConfigError, ModelFormatError
-from echodrive.layout import NUM_SENSORS, Action, Motion
+from echodrive.layout import NUM_SENSORS, Action, Motion, reverses_a_wheel
 
 CAR = RecoveryConfig(radius_m=1.0, period_s=0.1, spin_rate_radps=1.2, reverse_speed_mps=0.5)
 ONLY_STOP = np.array([False, True, False, False])
@@ -51,10 +46,34 @@ def test_the_spin_hands_back_only_when_the_fan_ahead_is_clear_and_forward_allowe
     assert run(rec, near, ALL, action=Action.FORWARD) == [Motion.SPIN_LEFT]
     # Clear beyond clear_m but FORWARD not allowed: keep spinning.
     assert run(rec, FAR, ONLY_STOP) == [Motion.SPIN_LEFT]
-    # Both: the policy's own action goes out, and the end is reported.
-    assert run(rec, FAR, ALL, action=Action.LEFT) == [Action.LEFT]
+    # Both: the end is reported, and the policy's own action goes out after one
+    # period at rest (LEFT turns the left wheel forward, the spin turned it back).
+    assert run(rec, FAR, ALL, action=Action.LEFT) == [Motion.STOP]
     assert rec.phase[0] == Phase.OFF
     assert [(e.kind, e.reason) for e in rec.events] == [("end", "clear")]
+    assert run(rec, FAR, ALL, action=Action.LEFT) == [Action.LEFT]
+
+
+def test_a_motion_that_reverses_a_wheel_comes_after_one_period_at_rest():
+    assert reverses_a_wheel(Motion.SPIN_LEFT, Motion.FORWARD)
+    assert reverses_a_wheel(Motion.SPIN_LEFT, Motion.SPIN_RIGHT)
+    assert reverses_a_wheel(Motion.REVERSE, Motion.SPIN_LEFT)
+    assert not reverses_a_wheel(Motion.FORWARD, Motion.LEFT)
+    assert not reverses_a_wheel(Motion.STOP, Motion.REVERSE)
+    assert not reverses_a_wheel(Motion.SPIN_RIGHT, Motion.STOP)
+    rec = Recovery(CAR)
+    rec.last_motion[0] = Motion.REVERSE
+    # The policy's FORWARD after a reverse: STOP first, then FORWARD, by either path.
+    assert rec.step_one(FAR, ALL, int(Action.FORWARD)) == Motion.STOP
+    assert rec.step_one(FAR, ALL, int(Action.FORWARD)) == Motion.FORWARD
+    assert rec.idle[0] == 0  # the period at rest is not the policy standing
+    # A settle period does not count toward the spin's turn.
+    rec = Recovery(CAR)
+    rec.last_motion[0] = Motion.SPIN_RIGHT
+    near = np.full(NUM_SENSORS, 0.5)
+    run(rec, near, ONLY_STOP, steps=9)
+    assert run(rec, near, ONLY_STOP) == [Motion.SPIN_LEFT]
+    assert rec.turned[0] > 0
 
 
 def test_a_car_standing_with_moves_allowed_spins_after_idle_s():
@@ -78,13 +97,14 @@ def test_a_full_turn_without_a_way_backs_up_where_the_look_around_saw_room():
     cfg = CAR
     rec = Recovery(cfg)
     tight = np.full(NUM_SENSORS, 0.7)  # never clear; room to back up 0.5 m and keep 0.15 m
-    motions = run(rec, tight, ONLY_STOP, steps=9 + cfg.spin_steps + 12)
+    motions = run(rec, tight, ONLY_STOP, steps=9 + cfg.spin_steps + 14)
     spin = motions[9 : 9 + cfg.spin_steps]
     assert set(spin) == {Motion.SPIN_LEFT}
+    # Each change of wheel direction comes after one period at rest.
     reverse = motions[9 + cfg.spin_steps :]
     n_back = round(cfg.reverse_m / cfg.reverse_speed_mps / cfg.period_s)
-    assert reverse[:n_back] == [Motion.REVERSE] * n_back
-    assert reverse[n_back] == Motion.SPIN_LEFT  # a fresh look from where it stopped
+    assert reverse[: n_back + 1] == [Motion.STOP] + [Motion.REVERSE] * n_back
+    assert reverse[n_back + 1 :] == [Motion.STOP, Motion.SPIN_LEFT, Motion.SPIN_LEFT]
     assert rec.reverses[0] == 1
 
 

@@ -14,7 +14,7 @@ import pytest
 from runtime_fakes import FAST, FakePolicy, FakePort, frame, run_loop
 
 from echodrive.deploy.carconfig import CarConfig, MotorConfig
-from echodrive.deploy.recovery import RecoveryConfig
+from echodrive.deploy.recovery_config import RecoveryConfig
 from echodrive.deploy.runtime import ControlLoop, FrameFault, RunLimits, StopReason, frame_ranges_m
 from echodrive.deploy.telemetry import TelemetryWriter, read_telemetry
 from echodrive.deploy.telemetry_report import summarize
@@ -191,7 +191,8 @@ def test_a_blocked_car_spins_after_a_second_and_hands_back_when_clear(tmp_path):
         loop, _, cmds = _recovering_run(script, 20, tel)
     car = CarConfig()
     motions = [c.action for c in cmds]
-    assert motions == [Motion.STOP] * 9 + [Motion.SPIN_LEFT] * 6 + [Motion.FORWARD] * 5
+    # One period at rest between the spin and FORWARD: the left wheel changes direction.
+    assert motions == [Motion.STOP] * 9 + [Motion.SPIN_LEFT] * 6 + [Motion.STOP] + [Motion.FORWARD] * 4
     spin = cmds[9]
     assert (spin.left_permille, spin.right_permille) == car.wire_duty_permille[Motion.SPIN_LEFT]
     s = loop.summary(StopReason.MAX_STEPS)

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from echodrive.deploy.recovery import RecoveryConfig
+from echodrive.deploy.recovery_config import RecoveryConfig
 from echodrive.deploy.shield import (
     DEFAULT_SHIELD_MARGIN_M,
     CarMotion,
