@@ -25,6 +25,7 @@ from echodrive.firmware_bridge.device.process import (
     stop_process,
 )
 from echodrive.hil.run import HilSpec, run_hil
+from echodrive.layout import Motion
 
 SEED = 10_019
 STEPS = 300
@@ -54,10 +55,14 @@ def _wait_for_cycles(telemetry, cycles: int, *procs, deadline_s: float = 120.0) 
     pytest.fail(f"{telemetry}: fewer than {cycles} cycles within {deadline_s:.0f} s")
 
 
-def _cycles(folder) -> list[tuple[int, tuple[int, ...], int]]:
-    """(seq, ranges_mm, action) of every cycle the runtime's telemetry recorded."""
+def _cycles(folder) -> list[tuple[int, tuple[int, ...], int, int]]:
+    """(seq, ranges_mm, action, motion) of every cycle the runtime's telemetry recorded."""
     records = (json.loads(line) for line in (folder / "telemetry.jsonl").open())
-    return [(r["seq"], tuple(r["ranges_mm"]), r["action"]) for r in records if r["type"] == "cycle"]
+    return [
+        (r["seq"], tuple(r["ranges_mm"]), r["action"], r.get("motion", r["action"]))
+        for r in records
+        if r["type"] == "cycle"
+    ]
 
 
 def test_firmware_lockstep_gives_the_emulators_episodes_exactly(
@@ -86,6 +91,36 @@ def test_firmware_lockstep_gives_the_emulators_episodes_exactly(
     assert len(fw_cycles) == STEPS and fw_cycles == emu_cycles  # sweep for sweep, action for action
     assert fw_episodes == emu_episodes and len(fw_episodes) >= 2
     assert {e["outcome"] for e in fw_episodes} & {"FP", "FN"}  # crashes, ended the same way
+
+
+def test_firmware_with_the_recovery_manoeuvres_gives_the_emulators_episodes_exactly(
+    firmware_built, onnx_model, tmp_path
+):
+    """The trained model behind its shield, with the runtime's recovery on: the
+    manoeuvres' wire codes (spins, reverses) drive the firmware's motors as the
+    emulator's drive model moves its car, sweep for sweep. The recovery settles
+    at rest before any change of wheel direction, so the firmware's reversal dead
+    time never acts within a control period."""
+    runs = {}
+    for device in (Device.FIRMWARE, Device.EMULATOR):
+        out = tmp_path / device.value
+        spec = HilSpec(model=onnx_model, device=device, seed=10_000, episodes=2, recovery=True)
+        s = run_hil(spec, out)
+        f = s["frames"]
+        # The device ends the link after its episodes: at most that one trip, link down.
+        trips = json.loads((out / "runtime_summary.json").read_text())["watchdog_trips"]
+        assert all(t["link_down"] and t["stopped_s"] is None for t in trips), (device, trips)
+        assert len(trips) <= 1 and s["watchdog_trips_device"] == 0, device
+        assert f["lost_exchanges"] == 0 and f["sensor_lost"] == 0, device
+        assert f["commands_bad_at_device"] == 0, device
+        emu = json.loads((out / "emulator_summary.json").read_text())
+        runs[device] = (emu["episodes"], _cycles(out), s["recovery"])
+    (fw_episodes, fw_cycles, fw_rec), (emu_episodes, emu_cycles, emu_rec) = runs.values()
+    manoeuvres = {c[3] for c in fw_cycles} & {Motion.SPIN_LEFT, Motion.SPIN_RIGHT, Motion.REVERSE}
+    assert fw_rec["started"] > 0 and manoeuvres, "the recovery never drove"
+    assert fw_cycles == emu_cycles  # sweep for sweep, motion for motion
+    assert fw_episodes == emu_episodes and len(fw_episodes) == 2
+    assert fw_rec == emu_rec
 
 
 def test_sigkill_of_the_runtime_firmware_watchdog_stops_the_motors(

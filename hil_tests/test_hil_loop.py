@@ -9,23 +9,34 @@ import pytest
 from echodrive.firmware_bridge.wire import LinkKind
 from echodrive.hil.run import HilSpec, run_hil
 from echodrive.testing.cli import run_cli
+from echodrive.testing.replay import replay_back_to_back
 
 SEEDS = (10_000, 10_001, 10_002)
 
 
-def _evaluate(model, seeds) -> dict:
-    res = run_cli("evaluate", model, "--seeds", f"{seeds[0]}-{seeds[-1]}", "--json")
+def _evaluate(model, seeds, recovery: str) -> dict:
+    res = run_cli(
+        "evaluate", model, "--seeds", f"{seeds[0]}-{seeds[-1]}", "--recovery", recovery, "--json"
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     return json.loads(res.stdout)
 
 
 @pytest.mark.parametrize(
-    ("link_kind", "model_fixture"),
-    [(LinkKind.SERIAL, "onnx_model"), (LinkKind.CAN_SLCAN, "table_model")],
+    ("link_kind", "model_fixture", "recovery"),
+    [
+        (LinkKind.SERIAL, "onnx_model", "off"),
+        (LinkKind.CAN_SLCAN, "table_model", "off"),
+        (LinkKind.SERIAL, "table_model", "on"),
+        (LinkKind.CAN_SLCAN, "onnx_model", "on"),
+    ],
 )
-def test_no_faults_loses_nothing_and_matches_evaluate(
-    link_kind, model_fixture, request, tmp_path, needs_emulator
+def test_no_faults_loses_nothing_and_matches_the_simulator(
+    link_kind, model_fixture, recovery, request, tmp_path, needs_emulator
 ):
+    """Episode for episode what the simulator gives: ``evaluate`` without the recovery;
+    with it, the episodes replayed back to back (the recovery carries over between them
+    on the device, as a car has no episodes)."""
     model = request.getfixturevalue(model_fixture)
     s = run_hil(
         # A patient device (250 ms per exchange): no exchange may be lost to a busy CPU here.
@@ -35,6 +46,7 @@ def test_no_faults_loses_nothing_and_matches_evaluate(
             seed=SEEDS[0],
             episodes=len(SEEDS),
             reply_timeout_ms=250,
+            recovery=recovery == "on",
         ),
         tmp_path,
     )
@@ -49,13 +61,19 @@ def test_no_faults_loses_nothing_and_matches_evaluate(
     assert all(t["link_down"] and t["stopped_s"] is None for t in run["watchdog_trips"])
     assert len(run["watchdog_trips"]) <= 1
 
-    ev = _evaluate(model, SEEDS)
     emu = json.loads((tmp_path / "emulator_summary.json").read_text())["episodes"]
     assert [e["seed"] for e in emu] == list(SEEDS)
-    assert [e["outcome"] for e in emu] == [e["outcome"] for e in ev["episodes"]]
-    assert [e["steps"] for e in emu] == [e["steps"] for e in ev["episodes"]]
-    assert (s["tp"], s["fp"], s["fn"]) == (ev["tp"], ev["fp"], ev["fn"])
-    assert s["f1"] == pytest.approx(ev["f1"], abs=0.01)
+    if recovery == "off":
+        ev = _evaluate(model, SEEDS, "off")
+        want = ev["episodes"]
+        assert (s["tp"], s["fp"], s["fn"]) == (ev["tp"], ev["fp"], ev["fn"])
+        assert s["f1"] == pytest.approx(ev["f1"], abs=0.01)
+        assert s["recovery"] is None
+    else:
+        want = replay_back_to_back(model, "urban", list(SEEDS))
+        assert s["recovery"]["started"] > 0  # the manoeuvres did drive
+    assert [e["outcome"] for e in emu] == [e["outcome"] for e in want]
+    assert [e["steps"] for e in emu] == [e["steps"] for e in want]
 
 
 @pytest.mark.parametrize(

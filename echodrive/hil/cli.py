@@ -41,6 +41,7 @@ def _hil_rows(s: dict) -> list[tuple[str, object]]:
         ("frames lost / corrupt", f"{f['sensor_lost']} / {f['sensor_corrupt_detected']}"),
         *_unreceived_note(f),
         ("watchdog trips host/device", f"{s['watchdog_trips_host']}/{s['watchdog_trips_device']}"),
+        ("recoveries (spins/reverses/waits)", _recoveries(s.get("recovery"))),
         (
             "cycle latency p50/p99 [us]",
             f"{_num(s['latency_us_p50'])} / {_num(s['latency_us_p99'])}",
@@ -64,6 +65,13 @@ def _unreceived_note(f: dict) -> list[tuple[str, object]]:
     if missing > explained:
         why += f", {missing - explained} sent after the host's last frame (in flight at its exit)"
     return [("  sent, not received", f"{missing}: {why}")]
+
+
+def _recoveries(rec: dict | None) -> str:
+    """The runtime's recovery counts, or that it was off."""
+    if rec is None:
+        return "off"
+    return f"{rec['started']} ({rec['spins']}/{rec['reverses']}/{rec['waits']})"
 
 
 def _num(x) -> str:
@@ -146,6 +154,12 @@ def register(subparsers) -> None:
     hil.add_argument("--seed", type=int, default=0, help="first episode seed (default 0)")
     hil.add_argument("--out", type=Path, help="folder for summaries and telemetry (default: temp)")
     hil.add_argument(
+        "--recovery",
+        choices=("on", "off"),
+        default="on",
+        help="the runtime's recovery manoeuvres when the policy is stuck (default on)",
+    )
+    hil.add_argument(
         "--json", action="store_true", help="print the summary as one JSON line (default: a table)"
     )
     hil.set_defaults(func=hil_command)
@@ -193,7 +207,7 @@ def hil_command(args: argparse.Namespace) -> int:
     spec = HilSpec(model=args.model, link_kind=CLI_LINK_KINDS[args.link_kind],
                    device=Device(args.device), steps=args.steps,
                    faults=args.faults, realtime=args.realtime, render=args.render, seed=args.seed,
-                   episodes=args.episodes)  # fmt: skip
+                   episodes=args.episodes, recovery=args.recovery == "on")  # fmt: skip
     with contextlib.ExitStack() as stack:
         workdir = args.out or Path(
             stack.enter_context(tempfile.TemporaryDirectory(prefix="echodrive-hil-"))

@@ -63,6 +63,7 @@ class HilSpec:
     baud: int = DEFAULT_BAUD  # [bit/s]
     reply_timeout_ms: float | None = None  # [ms] lockstep: device waits per command; None: auto
     timeout_s: float = 600.0  # [s] wall-clock cap of the whole run
+    recovery: bool = True  # the runtime's recovery manoeuvres (``echodrive run --recovery``)
 
     @property
     def reply_timeout(self) -> float:
@@ -134,7 +135,8 @@ def run_hil(spec: HilSpec, workdir: Path) -> dict:
     if spec.render:
         emu_cmd += ["--render"]
     run_cmd = cli_command("run", "--model", str(spec.model), "--summary", str(run_sum),
-                   "--telemetry", str(telemetry))  # fmt: skip
+                   "--telemetry", str(telemetry),
+                   "--recovery", "on" if spec.recovery else "off")  # fmt: skip
     if spec.episodes is None:
         run_cmd += ["--max-steps", str(spec.steps)]
     t0 = time.monotonic()
@@ -205,6 +207,7 @@ def merge_summaries(emu: dict, run: dict, wall_s: float, workdir: Path) -> dict:
         "watchdog_trips_host": len(run["watchdog_trips"]),
         "watchdog_trips_device": emu["watchdog"]["trip_count"],
         "reconnects": len(run["reconnects"]),
+        "recovery": run.get("recovery"),
         "latency_us_p50": run["latency_us_p50"],
         "latency_us_p99": run["latency_us_p99"],
         "faults": emu.get("faults"),
