@@ -74,8 +74,9 @@ class RuntimeTiming:
     #: Telemetry is fsynced this often (0: after every record), bounding what a
     #: power cut can lose without putting an SD-card fsync in every cycle.
     telemetry_fsync_period_s: float = 1.0  # [s]
-    #: The telemetry file is rotated when it reaches this size (FILE -> FILE.1 ->
-    #: FILE.2 ...), so a car that runs for weeks cannot fill its SD card.
+    #: The telemetry file is rotated when it reaches this size (FILE ->
+    #: FILE.rotated-1 -> FILE.rotated-2 ..., names logrotate never makes), so a
+    #: car that runs for weeks cannot fill its SD card.
     telemetry_max_mb: float = 50.0  # [MB] (10^6 bytes); 0: never rotate
     #: Rotated files kept besides the current one; older ones are deleted.
     telemetry_keep_files: int = 3  # [files]

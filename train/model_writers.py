@@ -10,7 +10,8 @@ The ONNX exporter is ``torch.onnx.export(dynamo=True)``: the TorchScript
 exporter (``dynamo=False``) is deprecated since torch 2.9 and slated for
 removal, and for this network both emit the same nodes. The network is
 exported with its scaling folded into the two layers (Gemm, Relu, Gemm; see
-:func:`fold_scaling`). Opset 18 and IR version 10 load in onnxruntime >= 1.22.
+:func:`fold_scaling`). Opset 18 and IR version 10 load in onnxruntime >= 1.18, the floor of the car's
+range in pyproject.toml (``.ci/arm64_check.sh`` drives such a model with it).
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ from echodrive.errors import ConfigError, ModelFormatError
 from echodrive.layout import NUM_SENSORS, RANGE_MAX_M, Action
 
 OPSET = 18  # Gemm and Relu at opset 18 run in any onnxruntime >= 1.14; the car needs <= 20
-IR_VERSION = 10  # ONNX 1.16+; onnxruntime loads IR 10 since 1.20, so 1.22 does
+IR_VERSION = 10  # ONNX 1.16+; onnxruntime loads IR 10 since 1.18 (ONNX 1.16)
 
 
 def quantize_q(q_table: np.ndarray) -> tuple[np.ndarray, float]:
