@@ -36,7 +36,7 @@ from echodrive.deploy.recovery import Recovery
 from echodrive.deploy.recovery_config import RecoveryConfig
 from echodrive.deploy.safety import Reconnector, Watchdog
 from echodrive.deploy.stats import RunStats
-from echodrive.deploy.telemetry import TelemetryWriter
+from echodrive.deploy.telemetry_sinks import TelemetrySink
 from echodrive.errors import LinkError
 from echodrive.firmware_bridge.fields import HELD_BIT, MM_TO_M, NO_ECHO_BIT
 from echodrive.firmware_bridge.host import Link
@@ -138,7 +138,7 @@ class ControlLoop:
         car: CarConfig,
         open_link: Callable[[str], Link],
         *,
-        telemetry: TelemetryWriter | None = None,
+        telemetry: TelemetrySink | None = None,
         recovery: RecoveryConfig | None = None,
         liveness: Callable[[bool], None] | None = None,
     ) -> None:

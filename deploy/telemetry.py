@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from echodrive.atomic import fsync_folder
-from echodrive.errors import EchodriveError
+from echodrive.errors import ConfigError, EchodriveError
 from echodrive.firmware_bridge.fields import MM_TO_M
 from echodrive.layout import ACTION_NAMES, NUM_SENSORS
 
@@ -59,7 +59,7 @@ class TelemetryFormatError(EchodriveError):
     """A telemetry file is missing, foreign or corrupt before its last line."""
 
 
-def _num(x: float) -> str:
+def json_number(x: float) -> str:
     """A float as a JSON number (``null`` where it is not finite)."""
     return f"{x:.7g}" if math.isfinite(x) else "null"
 
@@ -119,7 +119,7 @@ class TelemetryWriter:
     Args:
         path: the ``.jsonl`` file; created if missing, appended to otherwise.
         header: JSON-ready facts about the run (model, link, car), stored in
-            the header record.
+            the header record (:attr:`header`, with the format and the clocks).
         fsync_period_s: how often a background thread fsyncs [s]; 0 fsyncs
             after every record (strongest, slowest).
         max_bytes: rotate the file when it reaches this size [bytes]; 0 never.
@@ -145,17 +145,12 @@ class TelemetryWriter:
         self._reopen = threading.Event()  # set from a signal handler: no lock taken there
         self._stay_put = False  # a reopen failed: stay with the moved file until asked again
         self._lock = threading.Lock()
-        self._header = {
-            "type": "header",
-            "format": FORMAT_NAME,
-            "version": FORMAT_VERSION,
-            "started_unix_s": round(time.time(), 6),
-            "t0_monotonic_s": round(self.t0_monotonic_s, 6),
-            **header,
-        }
+        self.header = run_header(header, self.t0_monotonic_s)
         with self._lock:
             if self._max_bytes and _size(self.path) >= self._max_bytes:
-                self._shift_files()  # full with earlier runs: this one starts a fresh file
+                shift_rotated(
+                    self.path, self._keep_files
+                )  # full with earlier runs: this one starts a fresh file
             self._open_locked()
         self._thread: threading.Thread | None = None
         if not self._fsync_every_record:
@@ -184,7 +179,11 @@ class TelemetryWriter:
         ``action`` is the policy's; ``motion`` the Motion sent, written only
         where it differs (a recovery manoeuvre took over).
         """
-        q = "null" if q_values is None else "[" + ",".join(_num(float(v)) for v in q_values) + "]"
+        q = (
+            "null"
+            if q_values is None
+            else "[" + ",".join(json_number(float(v)) for v in q_values) + "]"
+        )
         extra = "" if motion is None or motion == action else f',"motion":{int(motion)}'
         self._write(
             f'{{"type":"cycle","t_s":{t_s:.6f},"device_time_us":{device_time_us},'
@@ -227,7 +226,7 @@ class TelemetryWriter:
         self._bytes = os.fstat(self._fh.fileno()).st_size
         if torn:
             self._fh.write("\n")  # the torn record keeps its own line; ours starts clean
-        header = self._header if self.part == 1 else {**self._header, "part": self.part}
+        header = self.header if self.part == 1 else {**self.header, "part": self.part}
         line = json.dumps(header, separators=(",", ":")) + "\n"
         self._fh.write(line)
         self._bytes += len(line) + torn
@@ -237,20 +236,13 @@ class TelemetryWriter:
         self._fh.flush()
         os.fsync(self._fh.fileno())
         self._fh.close()
-        self._shift_files()
+        shift_rotated(self.path, self._keep_files)
         self.part += 1
         self._open_locked()
 
     def _moved_locked(self) -> bool:
         """True if the path no longer names the open file (moved or deleted)."""
-        if self._stay_put:
-            return False
-        try:
-            st = os.stat(self.path)
-        except FileNotFoundError:
-            return True
-        mine = os.fstat(self._fh.fileno())
-        return (st.st_dev, st.st_ino) != (mine.st_dev, mine.st_ino)
+        return not self._stay_put and not names_open_file(self.path, self._fh.fileno())
 
     def _reopen_locked(self) -> None:
         """Finish the open file and go on at the path (a fresh file: the next part)."""
@@ -271,19 +263,6 @@ class TelemetryWriter:
             return
         old.close()
         log.info("telemetry: %s was moved away; writing on in a new file there", self.path)
-
-    def _shift_files(self) -> None:
-        """FILE -> FILE.rotated-1 -> -2 ... ; the oldest kept file is replaced (deleted)."""
-        try:
-            for index in range(self._keep_files, 0, -1):
-                source = self.path if index == 1 else rotated_path(self.path, index - 1)
-                if source.exists():
-                    os.replace(source, rotated_path(self.path, index))
-            fsync_folder(self.path.parent)  # a power cut must not undo a rotation
-        except OSError as exc:
-            raise TelemetryFormatError(
-                f"{self.path}: cannot rotate the telemetry file: {exc.strerror}"
-            ) from None
 
     def _fsync_loop(self, period_s: float) -> None:
         while not self._stop.wait(period_s):
@@ -322,6 +301,42 @@ class TelemetryWriter:
         self.close()
 
 
+def run_header(fields: dict, t0_monotonic_s: float) -> dict:
+    """The header record of a run that starts now, its clock at ``t0_monotonic_s`` [s]."""
+    return {
+        "type": "header",
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "started_unix_s": round(time.time(), 6),
+        "t0_monotonic_s": round(t0_monotonic_s, 6),
+        **fields,
+    }
+
+
+def shift_rotated(path: Path, keep_files: int) -> None:
+    """FILE -> FILE.rotated-1 -> -2 ... ; the oldest kept file is replaced (deleted)."""
+    try:
+        for index in range(keep_files, 0, -1):
+            source = path if index == 1 else rotated_path(path, index - 1)
+            if source.exists():
+                os.replace(source, rotated_path(path, index))
+        fsync_folder(path.parent)  # a power cut must not undo a rotation
+    except OSError as exc:
+        raise TelemetryFormatError(
+            f"{path}: cannot rotate the telemetry file: {exc.strerror}"
+        ) from None
+
+
+def names_open_file(path: Path, fd: int) -> bool:
+    """True if ``path`` still names the open file ``fd`` (not moved away or deleted)."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return False
+    mine = os.fstat(fd)
+    return (st.st_dev, st.st_ino) == (mine.st_dev, mine.st_ino)
+
+
 def _size(path: Path) -> int:
     """The file's size [bytes]; 0 if it does not exist."""
     try:
@@ -338,6 +353,7 @@ class TelemetryRun:
     t_s: np.ndarray  # [s] (N,) float64, host monotonic since the header
     device_time_us: np.ndarray  # [us] (N,) int64, the device's clock (uint32, wraps)
     seq: np.ndarray  # (N,) int64, sensor frame sequence numbers
+    ranges_mm: np.ndarray  # [mm] (N, 7) int64, the readings as recorded, no-echo as NO_ECHO_MM
     ranges_m: np.ndarray  # [m] (N, 7) float32, no-echo as NO_ECHO_M
     actions: np.ndarray  # (N,) int64, Action values: the policy's choices
     motions: np.ndarray  # (N,) int64, Motion values: what was sent (a manoeuvre or the action)
@@ -410,6 +426,16 @@ def read_telemetry(path: str | Path) -> TelemetryLog:
     return TelemetryLog(path=path, runs=built, torn_lines=torn)
 
 
+def select_runs(log: TelemetryLog, run: int | None) -> list[TelemetryRun]:
+    """Every run of a telemetry file, or only run ``run`` (1-based; -1 = the last)."""
+    runs = list(log.runs)
+    if run is None:
+        return runs
+    if not (1 <= run <= len(runs) or -len(runs) <= run <= -1):
+        raise ConfigError(f"--run {run}: {log.path} holds runs 1..{len(runs)}")
+    return [runs[run - 1 if run > 0 else run]]
+
+
 def _ranges_m(ranges_mm: np.ndarray) -> np.ndarray:
     """Recorded readings [mm] -> float32 metres, converted as the runtime converted them.
 
@@ -424,7 +450,6 @@ def _ranges_m(ranges_mm: np.ndarray) -> np.ndarray:
 def _run_arrays(header: dict, cycles: list[dict], events: list[dict]) -> TelemetryRun:
     n = len(cycles)
     ranges_mm = np.array([c["ranges_mm"] for c in cycles], dtype=np.int64).reshape(n, NUM_SENSORS)
-    ranges_m = _ranges_m(ranges_mm)
     q = np.full((n, len(ACTION_NAMES)), np.nan, dtype=np.float32)
     for i, c in enumerate(cycles):
         if c["q_values"] is not None:
@@ -434,7 +459,8 @@ def _run_arrays(header: dict, cycles: list[dict], events: list[dict]) -> Telemet
         t_s=np.array([c["t_s"] for c in cycles], dtype=np.float64),
         device_time_us=np.array([c["device_time_us"] for c in cycles], dtype=np.int64),
         seq=np.array([c["seq"] for c in cycles], dtype=np.int64),
-        ranges_m=ranges_m,
+        ranges_mm=ranges_mm,
+        ranges_m=_ranges_m(ranges_mm),
         actions=np.array([c["action"] for c in cycles], dtype=np.int64),
         motions=np.array([c.get("motion", c["action"]) for c in cycles], dtype=np.int64),
         q_values=q,
