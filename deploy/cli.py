@@ -1,4 +1,4 @@
-"""``echodrive run`` (drive the car) and ``echodrive telemetry summarize``.
+"""``echodrive run`` (drive the car), ``echodrive telemetry summarize`` and ``convert``.
 
 Only the standard library is imported here; the runtime modules are imported
 inside the commands, so ``echodrive run`` on the car never pulls in torch or
@@ -79,6 +79,12 @@ def register(subparsers) -> None:
         "--config", help="car config TOML (default, and with an empty value: built-in defaults)"
     )
     run.add_argument("--telemetry", help="append per-cycle JSON-lines records to this file")
+    run.add_argument(
+        "--mcap",
+        help="also (or instead) write the telemetry as MCAP with ROS 2 messages to this file, "
+        "for Foxglove or Lichtblick (an MCAP file already there is rotated away; needs "
+        "pip install 'echodrive[mcap]'; docs/telemetry.md)",
+    )
     run.add_argument("--max-steps", type=_positive_int, help="stop after N commands")
     run.add_argument("--duration", type=_positive_float, help="stop after S seconds")
     run.add_argument("--summary", help="write the run's figures as JSON here at exit (atomic)")
@@ -93,8 +99,9 @@ def register(subparsers) -> None:
     telemetry = subparsers.add_parser(
         "telemetry",
         help="read telemetry written by echodrive run",
-        description="Read the JSON-lines telemetry that echodrive run writes: one record per "
-        "control cycle, with its ranges, action, latency and link events.",
+        description="Read the telemetry that echodrive run writes, as JSON lines (--telemetry) "
+        "or MCAP (--mcap): one record per control cycle, with its ranges, action, latency and "
+        "link events.",
     )
     telemetry.set_defaults(func=lambda _args: _print_help(telemetry))
     sub = telemetry.add_subparsers(dest="telemetry_command", metavar="SUBCOMMAND")
@@ -105,11 +112,23 @@ def register(subparsers) -> None:
         "latency, watchdog trips, actions); --json prints them as JSON and --plot FILE "
         "draws the ranges and actions over device time.",
     )
-    summarize.add_argument("file", help="telemetry .jsonl file")
+    summarize.add_argument("file", help="telemetry file: .jsonl or .mcap (told apart by content)")
     summarize.add_argument("--plot", help="draw ranges and actions over time to this PNG")
     summarize.add_argument("--run", type=int, help="only run N (1-based; -1 = last) of the file")
     summarize.add_argument("--json", action="store_true", help="print JSON instead of text")
     summarize.set_defaults(func=summarize_command)
+    convert = sub.add_parser(
+        "convert",
+        help="write a JSON-lines telemetry file as MCAP, for Foxglove or Lichtblick",
+        description="Convert JSON-lines telemetry to MCAP with ROS 2 messages (sensor_msgs/Range "
+        "per sensor, the motor command, the events), as echodrive run --mcap writes it. A file "
+        "with several runs gives OUT.run-K.mcap for each, unless --run picks one. Needs "
+        "pip install 'echodrive[mcap]'; docs/telemetry.md shows how to open the result.",
+    )
+    convert.add_argument("file", help="telemetry .jsonl file")
+    convert.add_argument("out", help="the .mcap file to write (atomically)")
+    convert.add_argument("--run", type=int, help="only run N (1-based; -1 = last) of the file")
+    convert.set_defaults(func=convert_command)
 
 
 def _print_help(parser: argparse.ArgumentParser) -> int:
@@ -181,11 +200,15 @@ def _drive(args: argparse.Namespace, stop: StopRequest) -> int:
     _check_visible_to_service(args)
     car = load_car_config(args.config)
     parse_link_url(args.link)  # a bad URL is reported before anything else happens
+    if args.mcap:  # so is a missing extra
+        from echodrive.deploy.telemetry_mcap import mcap_libraries
+
+        mcap_libraries()
     if args.summary and not Path(args.summary).resolve().parent.is_dir():
         raise ConfigError(f"--summary {args.summary}: folder does not exist")
     policy = load_policy(args.model, expected_layout=car.expected_layout())
     recovery = _recovery(args, car, policy)
-    telemetry = _open_telemetry(args, car, policy.kind, recovery) if args.telemetry else None
+    telemetry = _open_telemetry(args, car, policy.kind, recovery)
     stop.telemetry = telemetry
     notifier = ServiceNotifier.from_environment()
     loop = ControlLoop(
@@ -297,10 +320,14 @@ def _recovery(args: argparse.Namespace, car, policy):
 
 
 def _open_telemetry(args: argparse.Namespace, car, model_kind: str, recovery):
-    """The run's telemetry writer, its header saying what drove on which link."""
-    from echodrive.deploy.telemetry import TelemetryWriter
+    """The run's telemetry writers (None without --telemetry and --mcap), their header
+    saying what drove on which link; both files get the same header and clock."""
+    if not (args.telemetry or args.mcap):
+        return None
+    from echodrive.deploy.telemetry import TelemetryWriter, run_header
+    from echodrive.deploy.telemetry_sinks import TelemetryTee
 
-    header = {
+    fields = {
         "model": str(args.model),
         "model_kind": model_kind,
         "link": args.link,
@@ -311,13 +338,23 @@ def _open_telemetry(args: argparse.Namespace, car, model_kind: str, recovery):
         "recovery": None if recovery is None else recovery.to_json(),
     }
     timing = car.timing
-    return TelemetryWriter(
-        args.telemetry,
-        header,
-        fsync_period_s=timing.telemetry_fsync_period_s,
-        max_bytes=round(timing.telemetry_max_mb * 1e6),
-        keep_files=timing.telemetry_keep_files,
-    )
+    policy = {
+        "fsync_period_s": timing.telemetry_fsync_period_s,
+        "max_bytes": round(timing.telemetry_max_mb * 1e6),
+        "keep_files": timing.telemetry_keep_files,
+    }
+    sinks = [TelemetryWriter(args.telemetry, fields, **policy)] if args.telemetry else []
+    if args.mcap:
+        from echodrive.deploy.telemetry_mcap import McapTelemetryWriter
+
+        header = sinks[0].header if sinks else run_header(fields, time.monotonic())
+        try:
+            sinks.append(McapTelemetryWriter(args.mcap, header, **policy))
+        except BaseException:
+            for sink in sinks:
+                sink.close()
+            raise
+    return sinks[0] if len(sinks) == 1 else TelemetryTee(sinks)
 
 
 def _finish_files(args: argparse.Namespace, telemetry, summary: dict, write_json) -> None:
@@ -331,7 +368,8 @@ def _finish_files(args: argparse.Namespace, telemetry, summary: dict, write_json
             finally:
                 telemetry.close()
         except OSError as exc:
-            log.error("telemetry %s could not be finished: %s", args.telemetry, exc)
+            files = " and ".join(f for f in (args.telemetry, args.mcap) if f)
+            log.error("telemetry %s could not be finished: %s", files, exc)
     if args.summary:
         try:
             write_json(args.summary, summary)
@@ -343,16 +381,12 @@ def summarize_command(args: argparse.Namespace) -> int:
     """Print the figures of each run in a telemetry file; optionally plot one."""
     import json
 
-    from echodrive.deploy.telemetry import read_telemetry
+    from echodrive.deploy.telemetry import select_runs
+    from echodrive.deploy.telemetry_mcap_reader import read_any_telemetry
     from echodrive.deploy.telemetry_report import plot_telemetry, summarize, summary_text
-    from echodrive.errors import ConfigError
 
-    tel = read_telemetry(args.file)
-    runs = list(tel.runs)
-    if args.run is not None:
-        if not (1 <= args.run <= len(runs) or -len(runs) <= args.run <= -1):
-            raise ConfigError(f"--run {args.run}: {args.file} holds runs 1..{len(runs)}")
-        runs = [runs[args.run - 1 if args.run > 0 else args.run]]
+    tel = read_any_telemetry(args.file)
+    runs = select_runs(tel, args.run)
     summaries = [summarize(r) for r in runs]
     if args.json:
         out = [{"header": r.header, **s.to_dict()} for r, s in zip(runs, summaries, strict=True)]
@@ -365,4 +399,16 @@ def summarize_command(args: argparse.Namespace) -> int:
     if args.plot:
         plot_telemetry(runs[-1], args.plot)
         print(f"plot written to {args.plot}")
+    return 0
+
+
+def convert_command(args: argparse.Namespace) -> int:
+    """Write a JSON-lines telemetry file as MCAP; print the files written."""
+    from echodrive.deploy.telemetry_mcap import convert_to_mcap
+    from echodrive.errors import ConfigError
+
+    if not Path(args.out).resolve().parent.is_dir():
+        raise ConfigError(f"{args.out}: folder does not exist")
+    for path in convert_to_mcap(args.file, args.out, args.run):
+        print(f"wrote {path}")
     return 0

@@ -30,6 +30,10 @@ CAR_MODULES = (
     "echodrive.deploy.discretize",
     "echodrive.deploy.linkcheck",
     "echodrive.deploy.telemetry_report",
+    "echodrive.deploy.telemetry_sinks",
+    "echodrive.deploy.telemetry_mcap",
+    "echodrive.deploy.telemetry_mcap_reader",
+    "echodrive.deploy.mcap_messages",
     "echodrive.firmware_bridge.messages",
     "echodrive.firmware_bridge.fields",
     "echodrive.firmware_bridge.wire",
@@ -64,3 +68,22 @@ def test_car_command_parsers_import_nothing_heavy() -> None:
         "    build_parser(command)\n"
     )
     assert heavy_modules_after(code) == []
+
+
+def test_mcap_is_imported_only_when_an_mcap_file_is_read_or_written(tmp_path) -> None:
+    """The ``mcap`` extra is optional on the car: the runtime and a JSON-lines summary
+    never load it."""
+    import subprocess
+    import sys
+
+    jsonl = tmp_path / "t.jsonl"
+    jsonl.write_text('{"type":"header","format":"echodrive-telemetry","version":1}\n')
+    code = (
+        "import sys\n"
+        "import echodrive.deploy.runtime, echodrive.deploy.cli\n"
+        "from echodrive.deploy.telemetry_mcap_reader import read_any_telemetry\n"
+        f"read_any_telemetry({str(jsonl)!r})\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('mcap', 'mcap_ros2')))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "[]"
