@@ -272,6 +272,7 @@ class ControlLoop:
                 self._policy.q_values(self._ranges),
                 float(latency_us),
                 motion=motion,
+                duty_permille=(left, right),
             )
 
     def _recover(self, action: Action) -> int:

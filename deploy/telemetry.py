@@ -42,7 +42,7 @@ import numpy as np
 from echodrive.atomic import fsync_folder
 from echodrive.errors import ConfigError, EchodriveError
 from echodrive.firmware_bridge.fields import MM_TO_M
-from echodrive.layout import ACTION_NAMES, NUM_SENSORS
+from echodrive.layout import ACTION_NAMES, DEFAULT_MOTION_DUTY_PERMILLE, NUM_SENSORS, Motion
 
 log = logging.getLogger(__name__)
 
@@ -173,6 +173,7 @@ class TelemetryWriter:
         q_values: Sequence[float] | None,
         latency_us: float,
         motion: int | None = None,
+        duty_permille: tuple[int, int] | None = None,
     ) -> None:
         """One control cycle: the frame acted on, the decision and its latency.
 
@@ -185,6 +186,8 @@ class TelemetryWriter:
             else "[" + ",".join(json_number(float(v)) for v in q_values) + "]"
         )
         extra = "" if motion is None or motion == action else f',"motion":{int(motion)}'
+        if motion == Motion.MANUAL and duty_permille is not None:
+            extra += f',"duty":[{int(duty_permille[0])},{int(duty_permille[1])}]'
         self._write(
             f'{{"type":"cycle","t_s":{t_s:.6f},"device_time_us":{device_time_us},'
             f'"seq":{seq},"ranges_mm":[{",".join(map(str, ranges_mm))}],'
@@ -357,6 +360,7 @@ class TelemetryRun:
     ranges_m: np.ndarray  # [m] (N, 7) float32, no-echo as NO_ECHO_M
     actions: np.ndarray  # (N,) int64, Action values: the policy's choices
     motions: np.ndarray  # (N,) int64, Motion values: what was sent (a manoeuvre or the action)
+    duty_permille: np.ndarray  # [permille] (N, 2) int64, (left, right) on the wire
     q_values: np.ndarray  # (N, 4) float32, NaN where not recorded
     latency_us: np.ndarray  # [us] (N,) float64, frame received -> command sent
     events: tuple[dict, ...]
@@ -447,9 +451,25 @@ def _ranges_m(ranges_mm: np.ndarray) -> np.ndarray:
     return np.asarray(metres, dtype=np.float32)[index].reshape(ranges_mm.shape)
 
 
+def _duties(header: dict, cycles: list[dict], motions: np.ndarray) -> np.ndarray:
+    """Each cycle's duties: recorded (MANUAL), or the header's table for its motion.
+
+    A run whose header is in an earlier file has no table: the defaults stand in.
+    """
+    table = header.get("wire_duty_permille") or DEFAULT_MOTION_DUTY_PERMILLE
+    out = np.zeros((len(cycles), 2), dtype=np.int64)
+    for i, (c, motion) in enumerate(zip(cycles, motions.tolist(), strict=True)):
+        if "duty" in c:
+            out[i] = c["duty"]
+        elif 0 <= motion < len(table):
+            out[i] = table[motion]
+    return out
+
+
 def _run_arrays(header: dict, cycles: list[dict], events: list[dict]) -> TelemetryRun:
     n = len(cycles)
     ranges_mm = np.array([c["ranges_mm"] for c in cycles], dtype=np.int64).reshape(n, NUM_SENSORS)
+    motions = np.array([c.get("motion", c["action"]) for c in cycles], dtype=np.int64)
     q = np.full((n, len(ACTION_NAMES)), np.nan, dtype=np.float32)
     for i, c in enumerate(cycles):
         if c["q_values"] is not None:
@@ -462,7 +482,8 @@ def _run_arrays(header: dict, cycles: list[dict], events: list[dict]) -> Telemet
         ranges_mm=ranges_mm,
         ranges_m=_ranges_m(ranges_mm),
         actions=np.array([c["action"] for c in cycles], dtype=np.int64),
-        motions=np.array([c.get("motion", c["action"]) for c in cycles], dtype=np.int64),
+        motions=motions,
+        duty_permille=_duties(header, cycles, motions),
         q_values=q,
         latency_us=np.array([c["latency_us"] for c in cycles], dtype=np.float64),
         events=tuple(events),

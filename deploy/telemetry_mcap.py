@@ -137,7 +137,8 @@ class _McapFile:
         channel, encoder = self._channels[topic]
         self._writer.add_message(channel, log_time=t_ns, data=encoder(message), publish_time=t_ns)
 
-    def cycle(self, t_s, device_time_us, seq, ranges_mm, action, q_values, latency_us, motion):
+    def cycle(self, t_s, device_time_us, seq, ranges_mm, action, q_values, latency_us, motion,
+              duty=None):  # fmt: skip
         """One cycle's seven ranges and its motor command, all stamped with its time.
 
         ``q_values`` are as recorded (empty: none); a reading outside the sensor's
@@ -148,7 +149,9 @@ class _McapFile:
             range_m = float("inf") if mm_ == NO_ECHO_MM else MM_TO_M.get(mm_, mm_ / 1000.0)
             self._put(mm.SONAR_TOPICS[i], t_ns, mm.range_message(t_ns, i, range_m))
         motion = int(action) if motion is None else int(motion)
-        left, right = self._duty[motion] if motion < len(self._duty) else (0, 0)
+        if duty is None:
+            duty = self._duty[motion] if 0 <= motion < len(self._duty) else (0, 0)
+        left, right = duty
         self._put(
             mm.MOTOR_TOPIC,
             t_ns,
@@ -252,12 +255,22 @@ class McapTelemetryWriter:
         return time.monotonic() - self.t0_monotonic_s
 
     def write_cycle(
-        self, t_s, device_time_us, seq, ranges_mm, action, q_values, latency_us, motion=None
+        self,
+        t_s,
+        device_time_us,
+        seq,
+        ranges_mm,
+        action,
+        q_values,
+        latency_us,
+        motion=None,
+        duty_permille=None,
     ) -> None:
         """One control cycle (the arguments of ``TelemetryWriter.write_cycle``)."""
         ranges = tuple(ranges_mm)
         q = None if q_values is None else tuple(map(float, q_values))
-        self._put(("cycle", t_s, device_time_us, seq, ranges, action, q, latency_us, motion))
+        duty = None if motion != Motion.MANUAL or duty_permille is None else tuple(duty_permille)
+        self._put(("cycle", t_s, device_time_us, seq, ranges, action, q, latency_us, motion, duty))
 
     def write_event(self, t_s: float, kind: str, **fields) -> None:
         self._put(("event", t_s, kind, fields))
@@ -287,9 +300,11 @@ class McapTelemetryWriter:
         while self._queue:
             record = self._queue.popleft()
             if record[0] == "cycle":
-                _, t_s, device_time_us, seq, ranges, action, q, latency_us, motion = record
+                _, t_s, device_time_us, seq, ranges, action, q, latency_us, motion, duty = record
                 q = _recorded_q(q)
-                self._file.cycle(t_s, device_time_us, seq, ranges, action, q, latency_us, motion)
+                self._file.cycle(
+                    t_s, device_time_us, seq, ranges, action, q, latency_us, motion, duty
+                )
             else:
                 self._file.event(*record[1:])
             if self._max_bytes and self._fh.tell() >= self._max_bytes:
@@ -415,6 +430,7 @@ def _write_run(file: _McapFile, run: TelemetryRun) -> None:
                 [] if np.isnan(q).all() else q.tolist(),
                 float(run.latency_us[i]),
                 int(run.motions[i]),
+                tuple(run.duty_permille[i].tolist()),
             )
         else:
             event = run.events[i]

@@ -128,6 +128,7 @@ class _Collector:
                     msg.motion,
                     q,
                     msg.latency_us,
+                    (msg.duty_left_permille, msg.duty_right_permille),
                 )
             )
         elif topic == mm.EVENTS_TOPIC:
@@ -162,6 +163,7 @@ class _Collector:
             ranges_m=np.where(no_echo, NO_ECHO_M, ranges).astype(np.float32),
             actions=np.array([c[4] for c in cycles], dtype=np.int64),
             motions=np.array([c[5] for c in cycles], dtype=np.int64),
+            duty_permille=np.array([c[8] for c in cycles], dtype=np.int64).reshape(n, 2),
             q_values=q,
             latency_us=np.array([c[7] for c in cycles], dtype=np.float64),
             events=events,

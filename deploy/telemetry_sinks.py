@@ -30,6 +30,7 @@ class TelemetrySink(Protocol):
         q_values: Sequence[float] | None,
         latency_us: float,
         motion: int | None = None,
+        duty_permille: tuple[int, int] | None = None,
     ) -> None: ...
 
     def write_event(self, t_s: float, kind: str, **fields) -> None: ...

@@ -43,7 +43,7 @@ WIRE_DUTY = [[500, 500], [0, 0], [300, 700], [700, 300], [-200, 200], [200, -200
 FIELDS = {"model": "m.onnx", "link": "fake", "car": "bench", "wire_duty_permille": WIRE_DUTY}
 REPO = Path(__file__).resolve().parents[2]
 ARRAYS = ("t_s", "device_time_us", "seq", "ranges_mm", "ranges_m", "actions", "motions",
-          "q_values", "latency_us")  # fmt: skip
+          "duty_permille", "q_values", "latency_us")  # fmt: skip
 
 
 def _drive(sink, n: int, *, seed: int = 0, first: int = 0) -> None:
@@ -56,6 +56,7 @@ def _drive(sink, n: int, *, seed: int = 0, first: int = 0) -> None:
         q = rng.standard_normal(4).astype(np.float32) * 10.0
         if i % 11 == 0:
             q[1] = np.nan  # a value the JSON lines record as null
+        motion = int(Motion.SPIN_LEFT) if i % 9 == 0 else Motion.MANUAL if i % 10 == 3 else None
         sink.write_cycle(
             sink.now_s() + i * 1e-3,
             (i * 123_457) % (1 << 32),
@@ -64,7 +65,8 @@ def _drive(sink, n: int, *, seed: int = 0, first: int = 0) -> None:
             i % 4,
             None if i % 13 == 0 else q,
             float(rng.integers(30, 900)),
-            motion=int(Motion.SPIN_LEFT) if i % 9 == 0 else None,
+            motion=motion,
+            duty_permille=(int(rng.integers(-500, 501)), -250) if motion == Motion.MANUAL else None,
         )
         if i % 17 == 0:
             sink.write_event(sink.now_s() + i * 1e-3, "watchdog_trip", silent_s=0.25, seq=i % 256)
@@ -124,9 +126,12 @@ def test_the_messages_are_ros2_ranges_motor_commands_and_logs(tmp_path):
     assert [c.motion for c in commands] == run.motions.tolist()
     assert [c.motion_name for c in commands] == [Motion(m).name for m in run.motions]
     assert [c.action_name for c in commands][:3] == ["FORWARD", "STOP", "LEFT"]
-    assert [(c.duty_left_permille, c.duty_right_permille) for c in commands] == [
-        tuple(WIRE_DUTY[m]) for m in run.motions
+    duties = [(c.duty_left_permille, c.duty_right_permille) for c in commands]
+    assert duties == [tuple(d) for d in run.duty_permille.tolist()]
+    assert [d for d, m in zip(duties, run.motions, strict=True) if m != Motion.MANUAL] == [
+        tuple(WIRE_DUTY[m]) for m in run.motions if m != Motion.MANUAL
     ]
+    assert (run.motions == Motion.MANUAL).sum() >= 3
     assert [c.latency_us for c in commands] == run.latency_us.tolist()
     logs = [msg for _, msg in by_topic[mm.EVENTS_TOPIC]]
     assert [g.name for g in logs] == [e["kind"] for e in run.events]
