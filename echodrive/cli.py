@@ -71,7 +71,7 @@ NEEDS_EXTRA = {
 }
 BENCH_NEEDS_EXTRA = {"sim": "sim", "paper": "train", "sweep": "sweep"}
 #: Import names of the extras' distributions where they differ from the name.
-IMPORT_NAMES = {"pytest-timeout": "pytest_timeout"}
+IMPORT_NAMES = {"pytest-timeout": "pytest_timeout", "mcap-ros2-support": "mcap_ros2"}
 DIST_NAME = "echodrive"
 
 _REQUIREMENT = re.compile(r"\s*([A-Za-z0-9][A-Za-z0-9._-]*)\s*(?:\[([^\]]*)\])?")
