@@ -9,7 +9,7 @@
 # bare venv this checks: torch, pygame, numba, gymnasium (and onnx, matplotlib,
 # ray) are not importable; `--version`, `--help`, bare `echodrive` and every
 # subcommand's `--help` work; a command that needs an extra refuses in one line
-# (so do `run --mcap` and `telemetry convert` without the mcap extra);
+# (so do `run --mcap`, `telemetry convert` and `run --web` without their extras);
 # `echodrive run` drives the emulator for a few seconds with the ONNX and with
 # the Q-table model; `telemetry summarize` reads what it wrote; `bench runtime`
 # times the two files. Exits non-zero at the first failure, naming the step.
@@ -126,14 +126,15 @@ rc=0
     >/dev/null 2>"$work/err.txt" || rc=$?
 [[ "$rc" == 2 ]] && grep -q "matplotlib" "$work/err.txt" || fail "--plot without matplotlib: exit $rc"
 
-step "--mcap and telemetry convert refuse in one line without the mcap extra"
+step "--mcap, telemetry convert and --web refuse in one line without their extras"
 for cmd in "run --model ${models[1]} --link serial:/dev/null --mcap $work/no.mcap" \
-    "telemetry convert $work/qtable.npz.jsonl $work/no.mcap"; do
+    "telemetry convert $work/qtable.npz.jsonl $work/no.mcap" \
+    "run --model ${models[1]} --link serial:/dev/null --web 8080"; do
     rc=0
     # shellcheck disable=SC2086  # the words of a command line
     "$bare/echodrive" $cmd >/dev/null 2>"$work/err.txt" || rc=$?
     [[ "$rc" == 2 && "$(wc -l <"$work/err.txt")" == 1 ]] || fail "$cmd: exit $rc, $(cat "$work/err.txt")"
-    grep -q "pip install 'echodrive\[mcap\]'" "$work/err.txt" || fail "$cmd does not name the mcap extra"
+    grep -qE "pip install 'echodrive\[(mcap|web)\]'" "$work/err.txt" || fail "$cmd does not name its extra"
     [[ ! -e "$work/no.mcap" ]] || fail "$cmd wrote $work/no.mcap before refusing"
 done
 

@@ -3,11 +3,13 @@
 # simavr for the firmware-in-the-loop tests; systemd for `systemd-analyze
 # verify` and `security` on the service's unit (tests/deploy/test_systemd_unit.py)
 # and, with python3-seccomp, its syscall filter (tests/deploy/test_service_sandbox.py);
-# debootstrap for the arm64 check (.ci/arm64_check.sh; its qemu is Debian 13's).
+# debootstrap for the arm64 check (.ci/arm64_check.sh; its qemu is Debian 13's);
+# chromium and chromium-driver for the live page's browser tests
+# (tests/deploy/test_dashboard_browser.py, driven by selenium).
 # Debian/Ubuntu; fails loudly.
 set -euo pipefail
 PACKAGES=(gcc-avr avr-libc avrdude simavr libsimavr-dev libelf-dev pkg-config gcc make
-    systemd python3-seccomp debootstrap)
+    systemd python3-seccomp debootstrap chromium chromium-driver)
 missing=()
 for p in "${PACKAGES[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -85,6 +85,20 @@ def register(subparsers) -> None:
         "for Foxglove or Lichtblick (an MCAP file already there is rotated away; needs "
         "pip install 'echodrive[mcap]'; docs/telemetry.md)",
     )
+    run.add_argument(
+        "--web",
+        metavar="[HOST:]PORT",
+        help="serve the live page here: watch the car, e-stop it (space), drive it by hand; "
+        "loopback unless HOST is given, control needs the token in the printed URL (or "
+        "$ECHODRIVE_WEB_TOKEN); needs pip install 'echodrive[web]' (docs/raspberry-pi.md)",
+    )
+    run.add_argument(
+        "--web-max-duty",
+        type=int,
+        default=500,
+        metavar="PERMILLE",
+        help="the page's throttle cap: largest manual duty, 0..1000 permille (default 500)",
+    )
     run.add_argument("--max-steps", type=_positive_int, help="stop after N commands")
     run.add_argument("--duration", type=_positive_float, help="stop after S seconds")
     run.add_argument("--summary", help="write the run's figures as JSON here at exit (atomic)")
@@ -204,11 +218,22 @@ def _drive(args: argparse.Namespace, stop: StopRequest) -> int:
         from echodrive.deploy.telemetry_mcap import mcap_libraries
 
         mcap_libraries()
+    if args.web:
+        from echodrive.deploy.dashboard.server import parse_web_address, websockets_modules
+
+        parse_web_address(args.web)
+        websockets_modules()
     if args.summary and not Path(args.summary).resolve().parent.is_dir():
         raise ConfigError(f"--summary {args.summary}: folder does not exist")
     policy = load_policy(args.model, expected_layout=car.expected_layout())
     recovery = _recovery(args, car, policy)
-    telemetry = _open_telemetry(args, car, policy.kind, recovery)
+    live, server = _open_web(args, car, policy)
+    try:
+        telemetry = _open_telemetry(args, car, policy.kind, recovery)
+    except BaseException:
+        if server is not None:
+            server.close()
+        raise
     stop.telemetry = telemetry
     notifier = ServiceNotifier.from_environment()
     loop = ControlLoop(
@@ -219,6 +244,7 @@ def _drive(args: argparse.Namespace, stop: StopRequest) -> int:
         telemetry=telemetry,
         recovery=recovery,
         liveness=None if notifier is None else lambda up: notifier.alive(up, args.link),
+        supervisor=live,
     )
     try:
         # A LinkError (no port, busy, permission) exits 2 with nothing driven; with
@@ -227,6 +253,8 @@ def _drive(args: argparse.Namespace, stop: StopRequest) -> int:
     except BaseException:
         if telemetry is not None:
             telemetry.close()
+        if server is not None:
+            server.close()
         raise
     start_s = time.monotonic() - t_start
     log.info("driving %s (%s) on %s; ready in %.2f s", args.model, policy.kind, args.link, start_s)
@@ -238,6 +266,8 @@ def _drive(args: argparse.Namespace, stop: StopRequest) -> int:
         log.critical("unexpected error, motors commanded STOP: %s", error, exc_info=True)
     finally:
         loop.close()  # STOP first, whatever happened
+        if server is not None:
+            server.close()
         if notifier is not None:
             notifier.stopping(reason.name.lower())
             notifier.close()
@@ -317,6 +347,21 @@ def _recovery(args: argparse.Namespace, car, policy):
         log.info("%s brings no recovery settings: driving without recovery manoeuvres", args.model)
         return None
     return car.recovery_config(policy.recovery)
+
+
+def _open_web(args: argparse.Namespace, car, policy):
+    """The live page's state and server for ``--web``; (None, None) without it."""
+    if not args.web:
+        return None, None
+    from echodrive.deploy.dashboard import open_dashboard
+    from echodrive.errors import ConfigError
+
+    if not 0 <= args.web_max_duty <= 1000:
+        raise ConfigError(f"--web-max-duty {args.web_max_duty}: outside 0..1000 permille")
+    live, server = open_dashboard(args.web, car, policy, args.model, args.web_max_duty)
+    where = "this machine only" if server.loopback else "anyone on this network with the token"
+    log.warning("live page at %s (%s)", server.url, where)
+    return live, server
 
 
 def _open_telemetry(args: argparse.Namespace, car, model_kind: str, recovery):

@@ -11,6 +11,8 @@ instead: turn on the spot, back up, wait. Around that core:
   with a doubling backoff while the loop keeps running;
 - figures (:mod:`echodrive.deploy.stats`): counters, latency histograms, the
   periodic status line and the run's summary;
+- a supervisor (the live page, :mod:`echodrive.deploy.dashboard.live`) may
+  replace each command (e-stop, pause, manual drive) and is shown each cycle;
 - shutdown: on a stop request, and before any unexpected exception
   propagates, the motors are sent STOP.
 
@@ -129,6 +131,9 @@ class ControlLoop:
         liveness: called once per loop iteration with whether the link is up
             (systemd's watchdog pings, :mod:`echodrive.deploy.sdnotify`); a
             loop that hangs stops calling it.
+        supervisor: the live page's ``LiveState``: ``command(motion, left,
+            right)`` may replace each command, ``observe(...)`` sees each
+            frame, ``tick(loop)`` returns its changes as telemetry events.
     """
 
     def __init__(
@@ -141,8 +146,10 @@ class ControlLoop:
         telemetry: TelemetrySink | None = None,
         recovery: RecoveryConfig | None = None,
         liveness: Callable[[bool], None] | None = None,
+        supervisor: Any = None,
     ) -> None:
         self._policy = policy
+        self._supervisor = supervisor
         self._liveness = liveness
         self._url = link_url
         self._timing = car.timing
@@ -211,6 +218,8 @@ class ControlLoop:
                     return reason
                 if self._liveness is not None:
                     self._liveness(self._link is not None)
+                if self._supervisor is not None:
+                    self._supervise()
                 if self._link is None:
                     self._try_reconnect(stop)
                 else:
@@ -255,6 +264,8 @@ class ControlLoop:
         action = self._policy.act(self._ranges)
         motion = int(action) if self.recovery is None else self._recover(action)
         left, right = self._duty[motion]
+        if self._supervisor is not None:
+            motion, left, right = self._supervisor.command(motion, left, right)
         try:
             link.send(MotorCommand(motion, left, right, answers_seq=frame.seq))
         except LinkError as exc:
@@ -262,6 +273,8 @@ class ControlLoop:
             return
         latency_us = (time.perf_counter_ns() - t_rx_ns) // 1000
         self.stats.cycle_done(latency_us)
+        if self._supervisor is not None:
+            self._supervisor.observe(frame, action, motion, (left, right), latency_us, self._ranges)
         if self._telemetry is not None:
             self._telemetry.write_cycle(
                 self._telemetry.now_s(),
@@ -300,6 +313,8 @@ class ControlLoop:
 
     def _on_invalid_frame(self, frame: SensorFrame, fault: FrameFault) -> None:
         self.stats.frames_invalid += 1
+        if self._supervisor is not None:
+            self._supervisor.observe(frame, None, None, (0, 0), 0, None)
         log.debug("invalid sensor frame seq %d (%s): not acted on", frame.seq, fault.name)
         self._event("invalid_frame", seq=frame.seq, reason=fault.name.lower())
         self._check_watchdog(self.now_s())
@@ -324,6 +339,22 @@ class ControlLoop:
             return
         self.stats.stops_sent += 1
         log.debug("STOP sent (%s)", why)
+
+    def _supervise(self) -> None:
+        """The live page's changes go to the telemetry; an e-stop's STOP goes out at once."""
+        for kind, fields in self._supervisor.tick(self):
+            self._event(kind, **fields)
+            if kind == "estop" and fields["latched"] and self._link is not None:
+                self._send_stop("estop")
+
+    @property
+    def link(self) -> Link | None:
+        """The open link, None while it is lost."""
+        return self._link
+
+    @property
+    def url(self) -> str:
+        return self._url
 
     def _on_link_lost(self, reason: str) -> None:
         now_s = self.now_s()

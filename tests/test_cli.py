@@ -24,7 +24,8 @@ from echodrive.testing.cli import run_cli
 
 #: What the car's bare install lacks (the distributions of the extras).
 DESK_MODULES = ("torch", "onnx", "onnxscript", "pygame", "gymnasium", "numba", "matplotlib",
-                "tqdm", "ray", "pytest", "hypothesis", "mcap", "mcap_ros2")  # fmt: skip
+                "tqdm", "ray", "pytest", "hypothesis", "selenium", "mcap", "mcap_ros2",
+                "websockets")  # fmt: skip
 
 BLOCKER = f"""
 import importlib.abc, sys

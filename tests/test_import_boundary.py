@@ -34,6 +34,11 @@ CAR_MODULES = (
     "echodrive.deploy.telemetry_mcap",
     "echodrive.deploy.telemetry_mcap_reader",
     "echodrive.deploy.mcap_messages",
+    "echodrive.deploy.dashboard",
+    "echodrive.deploy.dashboard.controls",
+    "echodrive.deploy.dashboard.protocol",
+    "echodrive.deploy.dashboard.live",
+    "echodrive.deploy.dashboard.server",
     "echodrive.firmware_bridge.messages",
     "echodrive.firmware_bridge.fields",
     "echodrive.firmware_bridge.wire",
@@ -70,9 +75,9 @@ def test_car_command_parsers_import_nothing_heavy() -> None:
     assert heavy_modules_after(code) == []
 
 
-def test_mcap_is_imported_only_when_an_mcap_file_is_read_or_written(tmp_path) -> None:
-    """The ``mcap`` extra is optional on the car: the runtime and a JSON-lines summary
-    never load it."""
+def test_mcap_and_websockets_are_imported_only_when_asked_for(tmp_path) -> None:
+    """The ``mcap`` and ``web`` extras are optional on the car: the runtime, the page's
+    modules and a JSON-lines summary never load them."""
     import subprocess
     import sys
 
@@ -81,9 +86,10 @@ def test_mcap_is_imported_only_when_an_mcap_file_is_read_or_written(tmp_path) ->
     code = (
         "import sys\n"
         "import echodrive.deploy.runtime, echodrive.deploy.cli\n"
+        "import echodrive.deploy.dashboard.server, echodrive.deploy.dashboard.live\n"
         "from echodrive.deploy.telemetry_mcap_reader import read_any_telemetry\n"
         f"read_any_telemetry({str(jsonl)!r})\n"
-        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('mcap', 'mcap_ros2')))\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('mcap', 'mcap_ros2', 'websockets')))\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "[]"

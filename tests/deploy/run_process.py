@@ -1,7 +1,8 @@
 """Helpers of the tests that run ``echodrive run`` as a process.
 
 :class:`PtyDevice` is the smallest honest device: sensor frames out, motor
-commands in, over a pty. :func:`runtime_process` starts the runtime and
+commands in, over a pty; :class:`StreamingDevice` offers frames by itself and
+times the commands. :func:`runtime_process` starts the runtime and
 never leaves it running; :class:`NotifySocket` stands in for systemd's
 notify socket; :func:`assert_refused` checks a bad-input exit.
 """
@@ -10,9 +11,11 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import select
 import socket
 import subprocess
+import sys
 import threading
 import time
 import tty
@@ -106,6 +109,74 @@ class PtyDevice:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def front_mm(seq: int) -> int:
+    return 300 + (seq * 37) % 3000
+
+
+FRAME_PERIOD_S = 0.05  # [s] StreamingDevice's frame period
+
+
+class StreamingDevice(PtyDevice):
+    """Sends a frame every FRAME_PERIOD_S and keeps (time, command) of everything it gets."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.timed: list[tuple[float, MotorCommand]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        seq = 0
+        while not self._stop.is_set():
+            os.write(self.master, encode(frame(seq, near_mm=front_mm(seq))))
+            until = time.monotonic() + FRAME_PERIOD_S
+            while (left := until - time.monotonic()) > 0:
+                ready, _, _ = select.select([self.master], [], [], left)
+                if ready:
+                    try:
+                        data = os.read(self.master, 4096)
+                    except OSError:
+                        return
+                    now = time.time()
+                    for msg in self.decoder.feed(data):
+                        if isinstance(msg, MotorCommand):
+                            self.timed.append((now, msg))
+            seq = (seq + 1) % 256
+
+    def first_after(self, t: float, want) -> float | None:
+        """When the first command after ``t`` that satisfies ``want`` came, or None."""
+        return next((at for at, cmd in list(self.timed) if at >= t and want(cmd)), None)
+
+    def since(self, t: float) -> list[MotorCommand]:
+        return [cmd for at, cmd in list(self.timed) if at >= t]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        super().close()
+
+
+@contextlib.contextmanager
+def web_runtime(
+    model: Path, tmp_path: Path, *args
+) -> Iterator[tuple[str, StreamingDevice, subprocess.Popen]]:
+    """``echodrive run --web 127.0.0.1:0`` against a :class:`StreamingDevice`, telemetry to
+    ``tmp_path/t.jsonl``; yields (the page's URL from its log, the device, the process)."""
+    log_path = tmp_path / "run.log"
+    with StreamingDevice() as device:
+        cmd = [sys.executable, "-m", "echodrive", "run", "--model", model,
+               "--link", f"serial:{device.path}", "--web", "127.0.0.1:0", "--web-max-duty", "400",
+               "--telemetry", tmp_path / "t.jsonl", "--duration", 120, *args]  # fmt: skip
+        with runtime_process(cmd, log_path) as proc:
+            deadline = time.monotonic() + PROC_TIMEOUT_S
+            while not (found := re.search(r"live page at (\S+)", log_path.read_text())):
+                assert proc.poll() is None, log_path.read_text()
+                assert time.monotonic() < deadline, "the runtime never logged its page's URL"
+                time.sleep(0.05)
+            yield found.group(1), device, proc
 
 
 class NotifySocket:

@@ -1,0 +1,151 @@
+"""The live page in a real browser (headless chromium, driven by selenium) against
+``echodrive run --web`` and a device on a pty: what the person sees, and what the
+device gets when they press the buttons.
+
+The device offers a sensor frame every 50 ms, its front reading a function of
+the frame's number, and keeps the time of every command it gets on the
+system clock, which the browser shares: a click is timed by the page itself
+(a selenium call took over 0.6 s on a loaded machine). Chromium and
+chromedriver come from .ci/system-packages.sh.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+import pytest
+from run_process import front_mm, web_runtime
+
+from echodrive.deploy.telemetry import read_telemetry
+from echodrive.layout import Motion
+
+ESTOP_BOUND_S = 0.2  # [s] the click -> the device sees STOP
+DEAD_MAN_BOUND_S = 0.5  # [s] the page closes -> the device sees STOP
+
+webdriver = pytest.importorskip(
+    "selenium.webdriver", reason="selenium: pip install 'echodrive[dev]'"
+)
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMEDRIVER = shutil.which("chromedriver")
+if not (CHROMIUM and CHROMEDRIVER):
+    pytest.skip(
+        "chromium and chromedriver: .ci/system-packages.sh installs them", allow_module_level=True
+    )
+
+
+def _wait(condition, timeout_s: float = 20.0, what: str = "the page"):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _browser():
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
+                "--window-size=1100,1000"):  # fmt: skip
+        options.add_argument(arg)
+    return webdriver.Chrome(service=webdriver.ChromeService(CHROMEDRIVER), options=options)
+
+
+@pytest.fixture
+def car(synthetic_table, tmp_path):
+    """The runtime with --web on loopback against a streaming device; (url, device, process)."""
+    with web_runtime(synthetic_table, tmp_path) as running:
+        yield running
+
+
+def _state(driver) -> dict | None:
+    return driver.execute_script("return window.echodrive.state")
+
+
+def test_the_page_shows_the_car_and_its_buttons_reach_the_device(car, tmp_path):
+    url, device, proc = car
+    driver = _browser()
+    try:
+        driver.get(url)
+        _wait(lambda: driver.execute_script("return window.echodrive.updates") >= 5)
+        # The sonar view follows the device: the front cone shows the frame's reading.
+        cycle = _wait(lambda: (_state(driver) or {}).get("cycle"))
+        assert round(cycle["ranges_m"][3] * 1000) == front_mm(cycle["seq"])
+        assert cycle["no_echo"][6] and cycle["ranges_m"][6] is None
+        assert driver.find_element("id", "link-state").text == "connected"
+        shot = tmp_path / "page.png"
+        driver.save_screenshot(str(shot))
+        _assert_not_blank(shot)
+
+        # Manual drive: W held -> MANUAL commands with the capped forward duty.
+        driver.find_element("css selector", "[data-mode=manual]").click()
+        _wait(lambda: _state(driver)["controls"]["mode"] == "manual")
+        t_drive = time.time()
+        keys = webdriver.ActionChains(driver).key_down("w")
+        keys.perform()
+        manual = _wait(lambda: [c for c in device.since(t_drive) if c.action == Motion.MANUAL],
+                       what="a MANUAL command")  # fmt: skip
+        assert manual[0].left_permille == manual[0].right_permille == 300  # the slider's 300
+
+        # E-stop, with W still held: the device sees STOP within 200 ms, and only STOP.
+        driver.find_element("id", "estop").click()
+        t_click = driver.execute_script("return window.echodrive.estopClickedAt") / 1000.0
+        t_stop = _wait(lambda: device.first_after(t_click, lambda c: c.action == Motion.STOP))
+        assert t_stop - t_click <= ESTOP_BOUND_S, t_stop - t_click
+        time.sleep(0.5)
+        assert {c.action for c in device.since(t_stop)} == {Motion.STOP}
+        assert driver.find_element("id", "estop-state").text == "E-STOP LATCHED"
+        keys.key_up("w").perform()
+
+        # Cleared, the car is paused; manual again, then the page closes with W held.
+        driver.find_element("id", "clear-estop").click()
+        _wait(lambda: _state(driver)["controls"]["mode"] == "paused")
+        driver.find_element("css selector", "[data-mode=manual]").click()
+        _wait(lambda: _state(driver)["controls"]["mode"] == "manual")
+        webdriver.ActionChains(driver).key_down("w").perform()
+        t_again = time.time()
+        _wait(lambda: device.first_after(t_again, lambda c: c.action == Motion.MANUAL))
+        # The page goes (a closed tab, a phone locked): when it left is the page's own clock.
+        t_closed = (
+            driver.execute_script("const t = Date.now(); location.href = 'about:blank'; return t;")
+            / 1000.0
+        )
+    finally:
+        driver.quit()
+    t_dead = _wait(lambda: device.first_after(t_closed, lambda c: c.action == Motion.STOP))
+    assert t_dead - t_closed <= DEAD_MAN_BOUND_S, t_dead - t_closed
+    time.sleep(0.5)
+    assert {c.action for c in device.since(t_dead)} == {Motion.STOP}
+
+    proc.terminate()
+    assert proc.wait(timeout=30) == 0
+    kinds = [e["kind"] for e in read_telemetry(tmp_path / "t.jsonl").runs[0].events]
+    assert kinds.count("estop") == 2 and "mode" in kinds
+
+
+def test_a_page_without_the_token_watches_but_cannot_stop_or_drive(car):
+    url, device, _ = car
+    driver = _browser()
+    try:
+        driver.get(url.split("#")[0])
+        _wait(lambda: driver.execute_script("return window.echodrive.updates") >= 3)
+        driver.find_element("id", "estop").click()
+        driver.find_element("css selector", "[data-mode=paused]").click()
+        state = _wait(
+            lambda: (s := _state(driver)) and s["page"]["refused"].get("bad_token") == 2 and s
+        )
+        assert state["controls"] == {**state["controls"], "estop": False, "mode": "policy"}
+    finally:
+        driver.quit()
+    assert device.timed and not any(c.action == Motion.MANUAL for _, c in device.timed)
+
+
+def _assert_not_blank(png: Path) -> None:
+    from PIL import Image
+
+    with Image.open(png) as img:
+        colors = img.convert("RGB").getcolors(maxcolors=1 << 20)
+    assert colors is None or len(colors) > 50, f"{png}: a blank page ({len(colors)} colours)"
