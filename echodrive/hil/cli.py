@@ -160,6 +160,12 @@ def register(subparsers) -> None:
         help="the runtime's recovery manoeuvres when the policy is stuck (default on)",
     )
     hil.add_argument(
+        "--web",
+        metavar="[HOST:]PORT",
+        help="serve the runtime's live page there (echodrive run --web; its URL, with the "
+        "token, goes to stderr); with --realtime the car drives at its own pace",
+    )
+    hil.add_argument(
         "--json", action="store_true", help="print the summary as one JSON line (default: a table)"
     )
     hil.set_defaults(func=hil_command)
@@ -207,7 +213,8 @@ def hil_command(args: argparse.Namespace) -> int:
     spec = HilSpec(model=args.model, link_kind=CLI_LINK_KINDS[args.link_kind],
                    device=Device(args.device), steps=args.steps,
                    faults=args.faults, realtime=args.realtime, render=args.render, seed=args.seed,
-                   episodes=args.episodes, recovery=args.recovery == "on")  # fmt: skip
+                   episodes=args.episodes, recovery=args.recovery == "on",
+                   web=args.web)  # fmt: skip
     with contextlib.ExitStack() as stack:
         workdir = args.out or Path(
             stack.enter_context(tempfile.TemporaryDirectory(prefix="echodrive-hil-"))

@@ -64,6 +64,7 @@ class HilSpec:
     reply_timeout_ms: float | None = None  # [ms] lockstep: device waits per command; None: auto
     timeout_s: float = 600.0  # [s] wall-clock cap of the whole run
     recovery: bool = True  # the runtime's recovery manoeuvres (``echodrive run --recovery``)
+    web: str | None = None  # [HOST:]PORT of the runtime's live page (``echodrive run --web``)
 
     @property
     def reply_timeout(self) -> float:
@@ -139,6 +140,8 @@ def run_hil(spec: HilSpec, workdir: Path) -> dict:
                    "--recovery", "on" if spec.recovery else "off")  # fmt: skip
     if spec.episodes is None:
         run_cmd += ["--max-steps", str(spec.steps)]
+    if spec.web is not None:
+        run_cmd += ["--web", spec.web]
     t0 = time.monotonic()
     # Logs go to files: an unread stderr pipe fills up and stalls the process.
     with (
@@ -161,6 +164,8 @@ def _run_pair(spec: HilSpec, emu_cmd, run_cmd, emu_log, run_log) -> tuple[int | 
         emu = subprocess.Popen(emu_cmd, stdout=subprocess.PIPE, stderr=emu_log, text=True)
         url = link_url(read_announcement(emu, STARTUP_TIMEOUT_S), spec.baud)
         run = subprocess.Popen([*run_cmd, "--link", url], stdout=subprocess.DEVNULL, stderr=run_log)
+        if spec.web is not None:
+            _announce_page(Path(run_log.name), run)
         deadline = time.monotonic() + spec.timeout_s
         while run.poll() is None:
             if spec.episodes is not None and emu.poll() is not None:
@@ -182,6 +187,17 @@ def _run_pair(spec: HilSpec, emu_cmd, run_cmd, emu_log, run_log) -> tuple[int | 
         stop_process(emu)
         if emu is not None and emu.stdout is not None:
             emu.stdout.close()
+
+
+def _announce_page(log_path: Path, run: subprocess.Popen) -> None:
+    """Print the URL of the runtime's live page (its log goes to a file) to stderr."""
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    while run.poll() is None and time.monotonic() < deadline:
+        for line in log_path.read_text(errors="replace").splitlines():
+            if "live page at " in line:
+                print(line.split("live page at ", 1)[1].split()[0], file=sys.stderr, flush=True)
+                return
+        time.sleep(0.05)
 
 
 def merge_summaries(emu: dict, run: dict, wall_s: float, workdir: Path) -> dict:
