@@ -57,8 +57,11 @@ def telemetry_write_us(folder: Path, records: int = TELEMETRY_RECORDS) -> tuple[
     return float(p50), float(p99)
 
 
-def run_loop_bench(model_path: str | None, *, steps: int = LOOP_STEPS) -> dict:
+def run_loop_bench(model_path: str | None, *, steps: int = LOOP_STEPS, page: bool = False) -> dict:
     """Run the loop for ``steps`` commands; return the runtime figures as a dict.
+
+    With ``page`` the runtime serves its live page (``--web``) and one page
+    watches it throughout (``page_updates_per_s``: the states it received).
 
     Keys: ``hil_steps_per_s``, ``cycle_latency_us_p50``, ``cycle_latency_us_p99``
     (frame received -> command sent, in the runtime), ``rss_mb`` (runtime peak
@@ -84,17 +87,16 @@ def run_loop_bench(model_path: str | None, *, steps: int = LOOP_STEPS) -> dict:
         try:
             url = link_url(read_announcement(emu, STARTUP_TIMEOUT_S), DEFAULT_BAUD)
             summary_path = folder / "run-summary.json"
+            cmd = _echodrive("run", "--model", str(model_path), "--link", url,
+                             "--max-steps", str(steps), "--summary", str(summary_path))  # fmt: skip
             launched_s = time.monotonic()
-            done = subprocess.run(
-                _echodrive("run", "--model", str(model_path), "--link", url,
-                           "--max-steps", str(steps), "--summary", str(summary_path)),
-                capture_output=True, text=True, timeout=RUN_TIMEOUT_S,
-            )  # fmt: skip
+            updates: list[float] = []
+            code, stderr = _run_runtime(cmd + ["--web", "127.0.0.1:0"] * page, folder, updates)
         finally:
             stop_process(emu)
             emu.stdout.close()
-        if done.returncode != 0:
-            raise EchodriveError(f"echodrive run failed (exit {done.returncode}):\n{done.stderr}")
+        if code != 0:
+            raise EchodriveError(f"echodrive run failed (exit {code}):\n{stderr}")
         s = json.loads(summary_path.read_text())
         tel_p50, tel_p99 = telemetry_write_us(folder)
     loop_s = s["duration_s"]
@@ -112,7 +114,65 @@ def run_loop_bench(model_path: str | None, *, steps: int = LOOP_STEPS) -> dict:
         "loop_watchdog_trips": len(s["watchdog_trips"]),
         "loop_link": "serial over a pty, echodrive emulate --mode lockstep",
         "loop_model": str(model_path) if source == "given" else source,
+        **({"page_updates_per_s": _rate(updates)} if page else {}),
     }
+
+
+def _run_runtime(cmd: list[str], folder: Path, updates: list[float]) -> tuple[int, str]:
+    """Run the runtime to its end; with ``--web`` a page watches it, its states' times
+    appended to ``updates``. (exit code, the end of its stderr)."""
+    import threading
+
+    log_path = folder / "runtime.log"
+    stop = threading.Event()
+    watcher = None
+    with open(log_path, "wb") as log_file:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file)
+    try:
+        if "--web" in cmd:
+            url = _page_url(log_path, proc)
+            watcher = threading.Thread(target=_watch, args=(url, stop, updates), daemon=True)
+            watcher.start()
+        proc.wait(timeout=RUN_TIMEOUT_S)
+    finally:
+        stop.set()
+        if watcher is not None:
+            watcher.join(timeout=5.0)
+        stop_process(proc)
+    return proc.returncode, log_path.read_text(errors="replace")[-3000:]
+
+
+def _page_url(log_path: Path, proc: subprocess.Popen) -> str:
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    while time.monotonic() < deadline and proc.poll() is None:
+        for line in log_path.read_text(errors="replace").splitlines():
+            if "live page at " in line:
+                return line.split("live page at ", 1)[1].split()[0]
+        time.sleep(0.02)
+    raise EchodriveError(f"the runtime logged no live page URL:\n{log_path.read_text()[-2000:]}")
+
+
+def _watch(url: str, stop, updates: list[float]) -> None:
+    """A page: take every state the runtime streams until ``stop`` or the runtime ends."""
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    host = url.split("/")[2]
+    try:
+        with connect(f"ws://{host}/ws", origin=f"http://{host}", open_timeout=10) as ws:
+            while not stop.is_set():
+                try:
+                    ws.recv(timeout=0.2)
+                except TimeoutError:
+                    continue
+                updates.append(time.monotonic())
+    except (ConnectionClosed, OSError):
+        pass  # the runtime finished its steps
+
+
+def _rate(times: list[float]) -> float | None:
+    """Events per second between the first and the last of ``times``."""
+    return (len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 else None
 
 
 if __name__ == "__main__":

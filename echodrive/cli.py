@@ -54,6 +54,7 @@ BENCH_MODULES = {
     "protocol": "echodrive.firmware_bridge.bench",
     "firmware": "echodrive.firmware_bridge.device.fil_bench",
     "sweep": "echodrive.train.sweep.bench",
+    "dashboard": "echodrive.deploy.dashboard.bench",
 }
 #: The extra each command needs beyond the bare install (absent: none). The
 #: emulator, ``hil`` and ``evaluate`` step the simulated world; ``export`` reads
@@ -69,7 +70,7 @@ NEEDS_EXTRA = {
     "quickstart": "train",
     "sweep": "sweep",
 }
-BENCH_NEEDS_EXTRA = {"sim": "sim", "paper": "train", "sweep": "sweep"}
+BENCH_NEEDS_EXTRA = {"sim": "sim", "paper": "train", "sweep": "sweep", "dashboard": "sim"}
 #: Import names of the extras' distributions where they differ from the name.
 IMPORT_NAMES = {"pytest-timeout": "pytest_timeout", "mcap-ros2-support": "mcap_ros2"}
 DIST_NAME = "echodrive"
