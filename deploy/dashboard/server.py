@@ -181,6 +181,8 @@ class DashboardServer:
                 self.refused["origin"] += 1
                 return connection.respond(403, "websocket origin is not this page's\n")
             return None
+        if path == "/favicon.ico":
+            return Response(204, "No Content", Headers())  # the page has no icon
         if path not in STATIC:
             return connection.respond(404, "not found\n")
         name, kind = STATIC[path]

@@ -51,7 +51,12 @@ def _browser():
     for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
                 "--window-size=1100,1000"):  # fmt: skip
         options.add_argument(arg)
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
     return webdriver.Chrome(service=webdriver.ChromeService(CHROMEDRIVER), options=options)
+
+
+def _script_errors(driver) -> list[str]:
+    return [e["message"] for e in driver.get_log("browser") if e["level"] == "SEVERE"]
 
 
 @pytest.fixture
@@ -76,6 +81,7 @@ def test_the_page_shows_the_car_and_its_buttons_reach_the_device(car, tmp_path):
         assert round(cycle["ranges_m"][3] * 1000) == front_mm(cycle["seq"])
         assert cycle["no_echo"][6] and cycle["ranges_m"][6] is None
         assert driver.find_element("id", "link-state").text == "connected"
+        assert _script_errors(driver) == []
         shot = tmp_path / "page.png"
         driver.save_screenshot(str(shot))
         _assert_not_blank(shot)
@@ -108,6 +114,7 @@ def test_the_page_shows_the_car_and_its_buttons_reach_the_device(car, tmp_path):
         webdriver.ActionChains(driver).key_down("w").perform()
         t_again = time.time()
         _wait(lambda: device.first_after(t_again, lambda c: c.action == Motion.MANUAL))
+        assert _script_errors(driver) == []
         # The page goes (a closed tab, a phone locked): when it left is the page's own clock.
         t_closed = (
             driver.execute_script("const t = Date.now(); location.href = 'about:blank'; return t;")
