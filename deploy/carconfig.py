@@ -38,6 +38,7 @@ MAX_DUTY_PERMILLE = 1000  # [permille] full duty, the wire format's int16 limit
 DUTY_MOTIONS: tuple[Motion, ...] = tuple(Motion)[: len(DEFAULT_MOTION_DUTY_PERMILLE)]
 TRIM_MIN = 0.5  # [-] smallest per-motor duty scale accepted
 TRIM_MAX = 1.5  # [-] largest per-motor duty scale accepted
+WEB_TOKEN_MIN_CHARS = 16  # the live page's token: long enough not to be guessed on a LAN
 
 
 @dataclass(frozen=True)
@@ -104,6 +105,7 @@ class CarConfig:
     timing: RuntimeTiming = field(default_factory=RuntimeTiming)
     recovery: bool = True
     recovery_settings: tuple[tuple[str, float], ...] = ()
+    web_token: str | None = None  # the live page's token; None: a fresh one each start
 
     def __post_init__(self) -> None:
         if len(self.duty_permille) == len(Action):  # the actions only: manoeuvres' defaults
@@ -180,6 +182,16 @@ def _check_config(cfg: CarConfig) -> None:
         raise ConfigError(
             f"runtime.telemetry_keep_files: {t.telemetry_keep_files} is outside 1..100"
         )
+    token = cfg.web_token
+    if token is not None and not (
+        len(token) >= WEB_TOKEN_MIN_CHARS
+        and token.isascii()
+        and token.isprintable()
+        and " " not in token
+    ):
+        raise ConfigError(
+            f"web.token: at least {WEB_TOKEN_MIN_CHARS} printable ASCII characters, no spaces"
+        )
     if t.reconnect_backoff_max_s < t.reconnect_backoff_initial_s:
         raise ConfigError("runtime.reconnect_backoff_max_s must be >= reconnect_backoff_initial_s")
 
@@ -212,7 +224,9 @@ def load_car_config(path: str | Path | None) -> CarConfig:
 
 def _from_dict(data: dict) -> CarConfig:
     """Build a CarConfig from parsed TOML, checking every key and type."""
-    _no_unknown(data, "", {"car", "sensors", "motors", "duty_permille", "runtime", "recovery"})
+    _no_unknown(
+        data, "", {"car", "sensors", "motors", "duty_permille", "runtime", "recovery", "web"}
+    )
     kwargs: dict = {}
     car = _table(data, "car")
     _no_unknown(car, "car", {"name"})
@@ -248,6 +262,10 @@ def _from_dict(data: dict) -> CarConfig:
     kwargs["recovery_settings"] = tuple(
         (k, _number(v, f"recovery.{k}")) for k, v in recovery.items() if k != "enabled"
     )
+    web = _table(data, "web")
+    _no_unknown(web, "web", {"token"})
+    if "token" in web:
+        kwargs["web_token"] = _typed(web["token"], str, "web.token")
     runtime = _table(data, "runtime")
     timing_names = {f.name for f in fields(RuntimeTiming)}
     _no_unknown(runtime, "runtime", timing_names)

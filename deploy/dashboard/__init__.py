@@ -11,20 +11,21 @@ from __future__ import annotations
 import os
 import secrets
 
-#: Environment variable that sets the page's token (else a fresh one each start).
+#: Environment variable that sets the page's token (before the car config's).
 TOKEN_ENV = "ECHODRIVE_WEB_TOKEN"
-MIN_TOKEN_CHARS = 16
 
 
-def page_token() -> str:
-    """The token every control message must carry: from the environment, or a fresh one."""
+def page_token(configured: str | None = None) -> str:
+    """The token every control message must carry: from the environment, else the car
+    config's ``[web] token``, else a fresh one."""
+    from echodrive.deploy.carconfig import WEB_TOKEN_MIN_CHARS
     from echodrive.errors import ConfigError
 
     token = os.environ.get(TOKEN_ENV)
     if token is None:
-        return secrets.token_urlsafe(18)
-    if len(token) < MIN_TOKEN_CHARS or not token.isascii() or not token.isprintable():
-        raise ConfigError(f"{TOKEN_ENV}: at least {MIN_TOKEN_CHARS} printable ASCII characters")
+        return configured or secrets.token_urlsafe(18)
+    if len(token) < WEB_TOKEN_MIN_CHARS or not token.isascii() or not token.isprintable():
+        raise ConfigError(f"{TOKEN_ENV}: at least {WEB_TOKEN_MIN_CHARS} printable ASCII characters")
     return token
 
 
@@ -46,6 +47,6 @@ def open_dashboard(address: str, car, policy, model: str, max_duty_permille: int
     algorithm = getattr(policy, "metadata", {}).get("algorithm", str(policy.kind))
     about = {"model": os.path.basename(model), "algorithm": algorithm, "car": car.name}
     live = LiveState(controls, policy, about, car.sensor_angles_deg)
-    server = DashboardServer(live, host, port, page_token())
+    server = DashboardServer(live, host, port, page_token(car.web_token))
     server.start()
     return live, server

@@ -249,3 +249,17 @@ def test_run_refuses_web_without_the_extra_or_with_a_bad_address(
         ready, _, _ = select.select([device.master], [], [], 0)
     assert_refused(out, needle)
     assert not ready
+
+
+def test_the_token_comes_from_the_environment_then_the_car_config_then_fresh(monkeypatch):
+    from echodrive.deploy.dashboard import TOKEN_ENV, page_token
+
+    monkeypatch.delenv(TOKEN_ENV, raising=False)
+    fresh = {page_token() for _ in range(3)}
+    assert len(fresh) == 3 and all(len(t) >= 16 for t in fresh)
+    assert page_token("from-the-car-config") == "from-the-car-config"
+    monkeypatch.setenv(TOKEN_ENV, "from-the-environment")
+    assert page_token("from-the-car-config") == "from-the-environment"
+    monkeypatch.setenv(TOKEN_ENV, "short")
+    with pytest.raises(ConfigError, match=TOKEN_ENV):
+        page_token()
