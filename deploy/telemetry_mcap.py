@@ -47,7 +47,13 @@ from echodrive.deploy.telemetry import (
 from echodrive.errors import EchodriveError
 from echodrive.firmware_bridge.fields import MM_TO_M
 from echodrive.firmware_bridge.messages import NO_ECHO_MM
-from echodrive.layout import DEFAULT_MOTION_DUTY_PERMILLE, NUM_SENSORS, SENSOR_ANGLES_DEG, Motion
+from echodrive.layout import (
+    DEFAULT_MOTION_DUTY_PERMILLE,
+    NUM_SENSORS,
+    SENSOR_ANGLES_DEG,
+    Motion,
+    motion_name,
+)
 
 log = logging.getLogger(__name__)
 
@@ -160,9 +166,9 @@ class _McapFile:
                 "device_time_us": int(device_time_us),
                 "seq": int(seq),
                 "action": int(action),
-                "action_name": _motion_name(int(action)),
+                "action_name": motion_name(int(action)),
                 "motion": motion,
-                "motion_name": _motion_name(motion),
+                "motion_name": motion_name(motion),
                 "duty_left_permille": int(left),
                 "duty_right_permille": int(right),
                 "q_values": q_values,
@@ -190,13 +196,6 @@ class _McapFile:
     def finish(self) -> None:
         """Write the summary and the footer: the file is complete."""
         self._writer.finish()
-
-
-def _motion_name(code: int) -> str:
-    try:
-        return Motion(code).name
-    except ValueError:
-        return f"UNKNOWN_{code}"
 
 
 class McapTelemetryWriter:

@@ -61,6 +61,14 @@ class Motion(enum.IntEnum):
 MANOEUVRES: tuple[Motion, ...] = (Motion.SPIN_LEFT, Motion.SPIN_RIGHT, Motion.REVERSE)
 
 
+def motion_name(code: int) -> str:
+    """The name of a Motion code, ``UNKNOWN_<code>`` for one no Motion has (a foreign log)."""
+    try:
+        return Motion(code).name
+    except ValueError:
+        return f"UNKNOWN_{code}"
+
+
 def sensor_layout() -> dict:
     """The layout as a JSON-ready dict, embedded in every exported model."""
     return {

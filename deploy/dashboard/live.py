@@ -20,17 +20,10 @@ import numpy as np
 from echodrive.deploy.dashboard.controls import Controls
 from echodrive.firmware_bridge.fields import HELD_BIT, NO_ECHO_BIT
 from echodrive.firmware_bridge.messages import NO_ECHO_MM
-from echodrive.layout import ACTION_NAMES, SENSOR_ANGLES_DEG, Motion
+from echodrive.layout import ACTION_NAMES, SENSOR_ANGLES_DEG, motion_name
 
 LINK_PERIOD_S = 0.1  # [s] how often the loop publishes its link state and counters
 LATENCY_WINDOW = 512  # cycles whose latencies give the page's p50/p99
-
-
-def _motion_name(code: int) -> str:
-    try:
-        return Motion(code).name
-    except ValueError:
-        return f"UNKNOWN_{code}"
 
 
 class LiveState:
@@ -126,7 +119,7 @@ class LiveState:
                 "faulty": [bool(s & ~(NO_ECHO_BIT | HELD_BIT)) for s in status],
                 "acted_on": action is not None,
                 "action": None if action is None else ACTION_NAMES[action],
-                "motion": None if motion is None else _motion_name(motion),
+                "motion": None if motion is None else motion_name(motion),
                 "duty_permille": list(duty),
                 "allowed": allowed,
                 "latency_us": latency_us,
