@@ -156,3 +156,27 @@ def _assert_not_blank(png: Path) -> None:
     with Image.open(png) as img:
         colors = img.convert("RGB").getcolors(maxcolors=1 << 20)
     assert colors is None or len(colors) > 50, f"{png}: a blank page ({len(colors)} colours)"
+
+
+def test_a_gamepads_left_stick_drives_in_manual_mode(car):
+    """The browser's Gamepad API, with a pad whose left stick is pushed forward."""
+    url, device, _ = car
+    driver = _browser()
+    try:
+        driver.get(url)
+        _wait(lambda: driver.execute_script("return window.echodrive.updates") >= 3)
+        driver.execute_script(
+            "navigator.getGamepads = () => [{connected: true, id: 'test pad', axes: [0, -1]}];"
+        )
+        driver.find_element("css selector", "[data-mode=manual]").click()
+        t0 = time.time()
+        manual = _wait(lambda: [c for c in device.since(t0) if c.action == Motion.MANUAL],
+                       what="a MANUAL command from the stick")  # fmt: skip
+        assert (manual[0].left_permille, manual[0].right_permille) == (300, 300)
+        assert driver.find_element("id", "gamepad").text == "test pad"
+        driver.execute_script("navigator.getGamepads = () => [];")  # the stick let go
+        t1 = time.time()
+        _wait(lambda: device.first_after(t1 + 0.4, lambda c: c.action == Motion.STOP))
+        assert not [c for c in device.since(t1 + 0.5) if c.action == Motion.MANUAL]
+    finally:
+        driver.quit()

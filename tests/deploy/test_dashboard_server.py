@@ -29,6 +29,8 @@ from echodrive.deploy.dashboard.live import LiveState
 from echodrive.deploy.dashboard.server import DashboardServer, parse_web_address
 from echodrive.deploy.telemetry import read_telemetry
 from echodrive.errors import ConfigError
+from echodrive.firmware_bridge.fields import NO_ECHO_BIT
+from echodrive.firmware_bridge.messages import SensorStatus
 from echodrive.layout import Motion
 from echodrive.testing.cli import cli_env
 
@@ -263,3 +265,15 @@ def test_the_token_comes_from_the_environment_then_the_car_config_then_fresh(mon
     monkeypatch.setenv(TOKEN_ENV, "short")
     with pytest.raises(ConfigError, match=TOKEN_ENV):
         page_token()
+
+
+def test_a_refused_frame_shows_its_faulty_sensor_and_no_decision():
+    """A frame the loop refuses (a stuck sensor) is shown as it came, marked, not acted on."""
+    live = LiveState(Controls(400), ShieldedPolicy(), {"model": "m", "algorithm": "fake"})
+    status = [0, 0, int(SensorStatus.STUCK), 0, 0, 0, NO_ECHO_BIT]
+    live.observe(frame(9, status=status), None, None, (0, 0), 0, None)
+    cycle = live.snapshot()["cycle"]
+    assert cycle["faulty"] == [False, False, True, False, False, False, False]
+    assert cycle["no_echo"][6] and not cycle["acted_on"]
+    assert (cycle["action"], cycle["motion"], cycle["allowed"]) == (None, None, None)
+    assert live.snapshot()["latency_us"] is None  # a refused frame has no cycle latency
