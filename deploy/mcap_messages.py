@@ -8,9 +8,10 @@ on ``/motor_command``, all stamped with the cycle's host time. Every event
 ``rcl_interfaces/msg/Log`` on ``/events``: its ``name`` is the event's kind
 and its ``msg`` the event's fields as compact JSON, so Foxglove's Log panel
 lists them and nothing is lost. ``/tf_static`` places each sensor's frame
-(``sonar_I``) on ``base_link`` at its angle, so a 3D panel draws the seven
-cones. The definitions are the ``ros2msg`` text the MCAP ``ros2`` profile
-stores in each file's schemas, dependencies appended as ROS 2 tools do.
+(``sonar_I``) on ``base_link`` at its angle, where a viewer that draws
+``Range`` messages (RViz) starts each reading. The definitions are the
+``ros2msg`` text the MCAP ``ros2`` profile stores in each file's schemas,
+dependencies appended as ROS 2 tools do.
 
 Only the standard library and :mod:`echodrive.layout` are imported here.
 """
