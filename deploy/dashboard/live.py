@@ -102,7 +102,8 @@ class LiveState:
         """The latest state as a JSON-ready dict."""
         cycle, link = self._cycle, self._link  # each read once: the loop may replace them
         out: dict = {"type": "state", "link": link, "controls": self.controls.state()}
-        lat = np.fromiter(self._latencies, dtype=np.int64) if self._latencies else None
+        recent = tuple(self._latencies)  # copied in one step: the loop appends meanwhile
+        lat = np.array(recent, dtype=np.int64) if recent else None
         out["latency_us"] = (
             None
             if lat is None

@@ -232,7 +232,11 @@ class DashboardServer:
             await asyncio.sleep(self._period_s)
             if not self._pages:
                 continue
-            state = self.live.snapshot()
+            try:
+                state = self.live.snapshot()
+            except Exception:  # a bug here must not end the stream for good
+                log.exception("the live page's state could not be built")
+                continue
             state["page"] = {"refused": dict(self.refused), "accepted": self.accepted,
                              "pages": len(self._pages), "loopback": self.loopback}  # fmt: skip
             text = json.dumps(state)
