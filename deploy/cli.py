@@ -89,8 +89,9 @@ def register(subparsers) -> None:
         "--web",
         metavar="[HOST:]PORT",
         help="serve the live page here: watch the car, e-stop it (space), drive it by hand; "
-        "loopback unless HOST is given, control needs the token in the printed URL (or "
-        "$ECHODRIVE_WEB_TOKEN); needs pip install 'echodrive[web]' (docs/raspberry-pi.md)",
+        "loopback unless HOST is given; control needs the token in the logged URL (the car "
+        "config's [web] token, $ECHODRIVE_WEB_TOKEN, or a fresh one); needs "
+        "pip install 'echodrive[web]' (docs/raspberry-pi.md, section 10)",
     )
     run.add_argument(
         "--web-max-duty",
