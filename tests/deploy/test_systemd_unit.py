@@ -182,14 +182,30 @@ def test_systemd_analyze_rates_the_sandbox_at_most_4():
     assert float(match.group(1)) <= SECURITY_TARGET, done.stdout
 
 
+def test_the_web_dropin_runs_the_units_command_with_the_page_and_private_ip_only():
+    dropin = parse_unit(SYSTEMD / "echodrive-web.conf")
+    (exec_start,) = values(UNIT, "Service", "ExecStart")
+    reset, command = values(dropin, "Service", "ExecStart")
+    assert reset == "" and command.split() == [*exec_start.split(), "--web", "${ECHODRIVE_WEB}"]
+    (allowed,) = values(dropin, "Service", "IPAddressAllow")
+    private = {"localhost", "link-local", "10.0.0.0/8", "172.16.0.0/12", "192.168.0.0/16"}
+    assert set(allowed.split()) == private  # never "any": not the internet
+    (families,) = values(dropin, "Service", "RestrictAddressFamilies")
+    assert set(families.split()) == set(
+        values(UNIT, "Service", "RestrictAddressFamilies")[0].split()
+    ) | {"AF_INET"}
+    assert "#ECHODRIVE_WEB=" in (SYSTEMD / "echodrive.env.example").read_text()
+
+
 @NEEDS_SYSTEMD_ANALYZE
-def test_systemd_analyze_verify_accepts_the_unit_and_its_can_dropin(tmp_path):
+@pytest.mark.parametrize("dropin", ["echodrive-can0.conf", "echodrive-web.conf"])
+def test_systemd_analyze_verify_accepts_the_unit_and_its_dropins(dropin, tmp_path):
     root = tmp_path / "root"
     shutil.copytree(UNIT_LIBRARY, root / UNIT_LIBRARY.relative_to("/"), symlinks=True)
     units = root / "etc/systemd/system"
     (units / "echodrive.service.d").mkdir(parents=True)
     shutil.copy(SYSTEMD / "echodrive.service", units)
-    shutil.copy(SYSTEMD / "echodrive-can0.conf", units / "echodrive.service.d/can0.conf")
+    shutil.copy(SYSTEMD / dropin, units / "echodrive.service.d" / dropin)
     binary = root / "opt/echodrive/venv/bin/echodrive"
     binary.parent.mkdir(parents=True)
     binary.write_text("#!/bin/sh\n")
