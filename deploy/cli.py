@@ -219,6 +219,8 @@ def _drive(args: argparse.Namespace, stop: StopRequest) -> int:
         from echodrive.deploy.telemetry_mcap import mcap_libraries
 
         mcap_libraries()
+        if args.telemetry and Path(args.mcap).resolve() == Path(args.telemetry).resolve():
+            raise ConfigError(f"--mcap {args.mcap}: the same file as --telemetry")
     if args.web:
         from echodrive.deploy.dashboard.server import parse_web_address, websockets_modules
 

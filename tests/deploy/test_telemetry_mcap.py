@@ -340,6 +340,15 @@ def test_run_writes_the_mcap_beside_or_instead_of_the_jsonl(jsonl_too, synthetic
         assert not tel.exists()
 
 
+def test_run_refuses_one_file_for_both_formats(synthetic_table, tmp_path):
+    tel = tmp_path / "t.jsonl"
+    with PtyDevice() as device:
+        out = run_cli("run", "--model", synthetic_table, "--link", f"serial:{device.path}",
+                      "--telemetry", tel, "--mcap", tmp_path / "." / "t.jsonl", timeout=PROC_TIMEOUT_S)  # fmt: skip
+    assert_refused(out, "--mcap", "the same file as --telemetry")
+    assert not tel.exists()
+
+
 def test_without_the_mcap_extra_run_and_convert_refuse_before_writing(synthetic_table, tmp_path):
     tel, mcap = tmp_path / "t.jsonl", tmp_path / "t.mcap"
     with PtyDevice() as device:
