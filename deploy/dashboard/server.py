@@ -32,7 +32,7 @@ import threading
 from importlib import resources
 from urllib.parse import urlsplit
 
-from echodrive.deploy.dashboard.protocol import MAX_MESSAGE_BYTES, Refused, parse_request
+from echodrive.deploy.dashboard.protocol import Refused, parse_request
 from echodrive.errors import ConfigError, EchodriveError
 
 log = logging.getLogger(__name__)
@@ -245,4 +245,4 @@ class DashboardServer:
                 slot[1].set()
 
 
-__all__ = ["MAX_MESSAGE_BYTES", "DashboardServer", "is_loopback", "parse_web_address"]
+__all__ = ["DashboardServer", "is_loopback", "parse_web_address", "websockets_modules"]
