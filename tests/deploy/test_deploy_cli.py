@@ -351,3 +351,36 @@ def test_crash_in_the_cli_sends_stop_writes_the_summary_and_exits_1(tmp_path, mo
     assert port.commands()[-1].action == Action.STOP
     s = json.loads(summ.read_text())
     assert s["stop_reason"] == "error" and "blew up" in s["error"]
+
+
+def test_a_model_exported_without_recovery_settings_drives_without_them(
+    synthetic_q_table, tmp_path
+):
+    """A model from before the recovery manoeuvres drives as it did: no manoeuvre, whatever
+    --recovery says; a model that brings its settings drives with them unless turned off."""
+    import argparse
+
+    from synthetic_models import synthetic_metadata, write_synthetic_table
+
+    from echodrive.deploy.cli import _recovery
+    from echodrive.deploy.model_format import NPZ_FILE
+    from echodrive.deploy.recovery_config import RECOVERY_KEY, RecoveryConfig
+
+    car = CarConfig()
+    (tmp_path / "old").mkdir()
+    (tmp_path / "new").mkdir()
+    old = load_policy(write_synthetic_table(tmp_path / "old" / NPZ_FILE, synthetic_q_table))
+    brought = RecoveryConfig(radius_m=0.2, period_s=0.1, spin_rate_radps=1.2,
+                             reverse_speed_mps=0.5, idle_s=6.0)  # fmt: skip
+    meta = synthetic_metadata(**{RECOVERY_KEY: brought.to_json()})
+    new = load_policy(write_synthetic_table(tmp_path / "new" / NPZ_FILE, synthetic_q_table, meta))
+    try:
+        assert old.recovery is None and new.recovery == brought
+        for flag in ("on", None):
+            args = argparse.Namespace(recovery=flag, model=tmp_path / "old")
+            assert _recovery(args, car, old) is None
+            assert _recovery(argparse.Namespace(recovery=flag, model="new"), car, new) == brought
+        assert _recovery(argparse.Namespace(recovery="off", model="new"), car, new) is None
+    finally:
+        old.close()
+        new.close()
