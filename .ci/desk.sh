@@ -38,7 +38,7 @@ start_emulator() {
     local kind path
     read -r kind path <"$work/emu.out" || { echo "no announcement from the emulator" >&2; return 1; }
     [[ "$kind" == serial ]] || { echo "unexpected emulator announcement: $kind $path" >&2; return 1; }
-    link="serial:$path?baud=115200"
+    link="serial:$path"  # the emulator and the host both default to 250,000 baud
 }
 
 stop_emulator() {

@@ -22,6 +22,11 @@ from pathlib import Path
 __all__ = ["PortAccess", "device_class", "permission_advice", "port_access"]
 
 PROC_DEVICES = Path("/proc/devices")
+#: Device classes a unit may allow by name: the Pi's GPIO UART drivers are built
+#: into its kernel, so /proc/devices always lists them when the unit starts.
+#: Any other class (ttyUSB, ttyACM: drivers loaded as modules, maybe after the
+#: unit started) is allowed by its major number, as the shipped unit does.
+BUILT_IN_CLASSES = frozenset({"ttyS", "ttyAMA"})
 
 
 @dataclass(frozen=True)
@@ -37,6 +42,7 @@ class PortAccess:
     in_group: bool  # the process has the file's group (primary or supplementary)
     file_access_ok: bool  # the file's permissions let this process read and write it
     device_class: str | None  # /proc/devices name of the major number (ttyS, ttyAMA, ttyUSB)
+    major: int  # the device's major number (188 ttyUSB, 166 ttyACM, 4 ttyS, 204 ttyAMA)
 
 
 def port_access(path: str) -> PortAccess | None:
@@ -56,6 +62,7 @@ def port_access(path: str) -> PortAccess | None:
         in_group=st.st_gid == os.getegid() or st.st_gid in os.getgroups(),
         file_access_ok=os.access(path, os.R_OK | os.W_OK),
         device_class=device_class(os.major(st.st_rdev), os.path.basename(device)),
+        major=os.major(st.st_rdev),
     )
 
 
@@ -89,13 +96,15 @@ def permission_advice(number: int, access: PortAccess) -> str:
     where = f"{access.path}" + (f" (-> {access.device})" if access.device != access.path else "")
     facts = f"{where} is {access.owner}:{access.group} mode {access.mode:04o}"
     if access.file_access_ok:
-        klass = access.device_class or "NAME"
+        klass = access.device_class
+        entry = klass if klass in BUILT_IN_CLASSES else str(access.major)
         return (
             f"{errno.errorcode.get(number, number)}: {facts}, which lets {access.user} open it, "
             "so the kernel's device cgroup refused it, not the file permissions. Under systemd "
             "DevicePolicy=closed allows only the unit's DeviceAllow= devices: add "
-            f"DeviceAllow=char-{klass} rw to echodrive.service (the shipped unit allows ttyUSB, "
-            "ttyACM, ttyS and ttyAMA), then sudo systemctl daemon-reload"
+            f"DeviceAllow=char-{entry} rw to echodrive.service (the shipped unit allows "
+            "char-188 and char-166, ttyUSB and ttyACM by major number, and char-ttyS and "
+            "char-ttyAMA by name), then sudo systemctl daemon-reload"
         )
     if access.group == "tty":
         return (

@@ -14,7 +14,7 @@ from echodrive.firmware_bridge.host.access import PortAccess, device_class, perm
 def _access(**changes) -> PortAccess:
     base = dict(path="/dev/serial0", device="/dev/ttyS0", owner="root", group="dialout",
                 mode=0o660, user="pi", in_group=True, file_access_ok=True,
-                device_class="ttyS")  # fmt: skip
+                device_class="ttyS", major=4)  # fmt: skip
     return PortAccess(**{**base, **changes})
 
 
@@ -26,6 +26,13 @@ def test_a_user_already_in_the_group_is_never_told_to_join_it():
     cgroup = permission_advice(errno.EPERM, _access())
     assert "device cgroup" in cgroup and "DeviceAllow=char-ttyS rw" in cgroup
     assert "usermod" not in cgroup and "/dev/serial0 (-> /dev/ttyS0)" in cgroup
+    usb = permission_advice(
+        errno.EPERM,
+        _access(path="/dev/ttyUSB0", device="/dev/ttyUSB0", device_class="ttyUSB", major=188),
+    )
+    assert "DeviceAllow=char-188 rw" in usb and "char-ttyUSB" not in usb
+    unnamed = permission_advice(errno.EPERM, _access(device_class=None, major=166))
+    assert "DeviceAllow=char-166 rw" in unnamed
     mode = permission_advice(errno.EACCES, _access(mode=0o600, file_access_ok=False))
     assert "may not read and write" in mode and "usermod" not in mode
 
