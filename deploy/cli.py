@@ -22,7 +22,7 @@ END_EVENT_KEYS = (
     "error",
     "cycles",
     "frames_received",
-    "frames_invalid",
+    "frames_faulted",
     "frames_lost",
     "crc_errors",
     "framing_errors",
@@ -224,8 +224,8 @@ def _drive(args: argparse.Namespace, stop: StopRequest) -> int:
         )
         _finish_files(args, telemetry, summary, write_json_atomic)
     log.info(
-        "stopped (%s): %d cycles, %d frames lost, %d invalid, %d watchdog trips, %d reconnects",
-        *(summary[k] for k in ("stop_reason", "cycles", "frames_lost", "frames_invalid")),
+        "stopped (%s): %d cycles, %d frames lost, %d faulted, %d watchdog trips, %d reconnects",
+        *(summary[k] for k in ("stop_reason", "cycles", "frames_lost", "frames_faulted")),
         len(summary["watchdog_trips"]),
         len(summary["reconnects"]),
     )

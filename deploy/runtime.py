@@ -247,7 +247,7 @@ class ControlLoop:
             self._reset_recovery("sequence gap")  # its clock counts sweeps, and some are gone
         fault = frame_ranges_m(frame, self._ranges)
         if fault is not None:
-            self._on_invalid_frame(frame, fault)
+            self._on_faulted_frame(frame, fault)
             return
         self._answer_seq = frame.seq
         self.watchdog.valid_frame(self.now_s())
@@ -296,10 +296,10 @@ class ControlLoop:
         log.info("recovery %s: %s (%s)", kind, phase, reason)
         self._event("recovery", step=kind, phase=phase, reason=reason)
 
-    def _on_invalid_frame(self, frame: SensorFrame, fault: FrameFault) -> None:
-        self.stats.frames_invalid += 1
-        log.debug("invalid sensor frame seq %d (%s): not acted on", frame.seq, fault.name)
-        self._event("invalid_frame", seq=frame.seq, reason=fault.name.lower())
+    def _on_faulted_frame(self, frame: SensorFrame, fault: FrameFault) -> None:
+        self.stats.frames_faulted += 1
+        log.debug("faulted sensor frame seq %d (%s): not acted on", frame.seq, fault.name)
+        self._event("faulted_frame", seq=frame.seq, reason=fault.name.lower())
         self._check_watchdog(self.now_s())
 
     # -- safety ----------------------------------------------------------------

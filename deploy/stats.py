@@ -60,7 +60,7 @@ class RunStats:
     def __init__(self) -> None:
         self.cycles = 0  # commands sent answering a valid frame
         self.frames_received = 0
-        self.frames_invalid = 0
+        self.frames_faulted = 0  # valid sensor frames reporting a broken sensor: not driven on
         self.stops_sent = 0  # STOP commands from the watchdog or on shutdown
         self.recoveries = 0  # recovery manoeuvres started
         self.loop_cpu_s = 0.0  # [s] CPU time of this process inside run() (all threads)
@@ -135,7 +135,7 @@ class RunStats:
         self._window.clear()
         self._window_start = (now_s, self.cycles)
         self._window_counters = counters
-        if window.frames_received == 0 and noise > 0:
+        if window.messages_received == 0 and noise > 0:
             return (
                 f"status: no valid frame in {now_s - start_s:.1f} s, yet input arrives: "
                 f"{window.bytes_discarded} bytes discarded, {window.frames_rejected} frames "
@@ -147,7 +147,7 @@ class RunStats:
         return (
             f"status: {rate:.0f} cycles/s, latency p99 {p99}, frames lost {self.frames_lost}, "
             f"crc errors {counters.crc_errors}, framing errors {counters.framing_errors}, "
-            f"bytes discarded {counters.bytes_discarded}, invalid frames {self.frames_invalid}, "
+            f"bytes discarded {counters.bytes_discarded}, faulted frames {self.frames_faulted}, "
             f"watchdog trips {watchdog_trips}, reconnects {reconnects}",
             False,
         )
@@ -183,7 +183,7 @@ class RunStats:
             "cycles": self.cycles,
             "cycle_rate_hz": self.cycles / duration_s if duration_s > 0 else 0.0,
             "frames_received": self.frames_received,
-            "frames_invalid": self.frames_invalid,
+            "frames_faulted": self.frames_faulted,
             "frames_lost": self.frames_lost,
             "crc_errors": counters.crc_errors,
             "framing_errors": counters.framing_errors,

@@ -22,6 +22,9 @@ from echodrive.errors import EchodriveError
 from echodrive.firmware_bridge.fields import SEQ_MODULO
 from echodrive.layout import ACTION_NAMES, NO_ECHO_M
 
+#: The event of a sensor frame the runtime would not drive on; an older runtime
+#: wrote the same event as ``invalid_frame``, and both are counted.
+FAULTED_FRAME_EVENTS = ("faulted_frame", "invalid_frame")
 #: Events after which the gap to the next frame is an outage, not lost frames.
 OUTAGE_EVENTS = frozenset({"watchdog_trip", "link_lost", "link_wait"})
 DEVICE_CLOCK_MODULO_US = 1 << 32  # [us] SensorFrame.device_time_us is a uint32
@@ -40,7 +43,7 @@ class TelemetrySummary:
     latency_us_p99: float | None  # [us]
     latency_us_max: float | None  # [us]
     frames_missing: int  # sequence numbers skipped between acted-on frames, outages excluded
-    invalid_frames: int
+    faulted_frames: int  # sensor frames the runtime did not drive on (a sensor fault)
     watchdog_trips: int
     watchdog_stopped_s: float  # [s] total time the watchdog held the car stopped
     reconnects: int
@@ -69,7 +72,7 @@ def summarize(run: TelemetryRun) -> TelemetrySummary:
         latency_us_p99=float(np.percentile(lat, 99)) if n else None,
         latency_us_max=float(lat.max()) if n else None,
         frames_missing=_frames_missing(run),
-        invalid_frames=kinds.count("invalid_frame"),
+        faulted_frames=sum(kinds.count(k) for k in FAULTED_FRAME_EVENTS),
         watchdog_trips=kinds.count("watchdog_trip"),
         watchdog_stopped_s=float(sum(e.get("stopped_s", 0.0) for e in clears)),
         reconnects=kinds.count("reconnected"),
@@ -152,7 +155,7 @@ def summary_text(path, header: dict, s: TelemetrySummary) -> str:
         f"  cycles           {s.cycles} in {s.duration_s:.2f} s ({s.cycle_rate_hz:.1f} Hz)",
         f"  latency          p50 {us(s.latency_us_p50)} us, p99 {us(s.latency_us_p99)} us, "
         f"max {us(s.latency_us_max)} us (frame received -> command sent)",
-        f"  frames missing   {s.frames_missing} (outside outages), invalid {s.invalid_frames}",
+        f"  frames missing   {s.frames_missing} (outside outages), faulted {s.faulted_frames}",
         f"  watchdog trips   {s.watchdog_trips} (stopped {s.watchdog_stopped_s:.2f} s)",
         f"  reconnects       {s.reconnects}",
         f"  actions          {actions}",

@@ -51,14 +51,14 @@ def test_byte_faults_are_detected_as_injected(faults, onnx_model, tmp_path, need
     lost = run["link_counters"]["lost_frames"]
     assert undeliverable - statuses_lost - 2 <= lost <= undeliverable
     in_flight = (
-        emu["frames"]["messages_sent"] - undeliverable - run["link_counters"]["frames_received"]
+        emu["frames"]["messages_sent"] - undeliverable - run["link_counters"]["messages_received"]
     )
     assert 0 <= in_flight <= 1
     detected = s["frames"]["sensor_corrupt_detected"]
     assert (
         (undeliverable + 1) // 2 <= detected <= undeliverable + inj["bursts"] + inj["bits_flipped"]
     )
-    assert run["frames_invalid"] == 0  # nothing corrupt reached the policy
+    assert run["frames_faulted"] == 0  # nothing corrupt reached the policy
 
 
 def test_flipped_bits_over_can_are_detected(table_model, tmp_path, needs_emulator):
@@ -68,7 +68,7 @@ def test_flipped_bits_over_can_are_detected(table_model, tmp_path, needs_emulato
         s["frames"]["sensor_corrupt_detected"] + run["link_counters"].get("incomplete_messages", 0)
         > 0
     )
-    assert run["frames_invalid"] == 0
+    assert run["frames_faulted"] == 0
 
 
 def test_delay_adds_latency_without_watchdog_trips(onnx_model, tmp_path, needs_emulator):
@@ -107,7 +107,7 @@ def test_disconnect_and_return_reconnects_within_a_second(onnx_model, tmp_path, 
 def test_noecho_readings_reach_the_policy_as_no_echo(onnx_model, tmp_path, needs_emulator):
     _s, emu, run = _run(onnx_model, tmp_path, "noecho=0.2", steps=300)
     injected = emu["faults_injected"]["noecho_readings"]
-    assert injected > 0 and run["frames_invalid"] == 0
+    assert injected > 0 and run["frames_faulted"] == 0
     ranges = read_telemetry(tmp_path / "telemetry.jsonl").runs[-1].ranges_m
     assert int((ranges == NO_ECHO_M).sum()) >= injected
 

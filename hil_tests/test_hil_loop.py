@@ -134,4 +134,4 @@ def test_real_port_loop(real_link, onnx_model, tmp_path):
     )
     assert res.returncode == 0, res.stderr[-2000:]
     s = json.loads(summ.read_text())
-    assert s["cycles"] == 200 and s["frames_lost"] == 0 and s["frames_invalid"] == 0
+    assert s["cycles"] == 200 and s["frames_lost"] == 0 and s["frames_faulted"] == 0

@@ -245,6 +245,7 @@ class CanDecoderStats:
     lost_frames: int = 0  # frames missing by the alive counter (accepted steps of 2..MAX)
     incomplete_messages: int = 0  # multi-frame messages dropped for a missing/bad part
     seq_gaps: int = 0  # missing message seq numbers, per message type
+    seq_repeats: int = 0  # messages delivered with the seq of the previous one of their type
     malformed_frames: int = 0  # wrong DLC, remote or FD frames on our IDs
     out_of_range: int = 0  # CRC-valid frames (or whole sweeps) with a value out of range
     unknown_motions: int = 0  # MotorCommand frames whose action code is not a Motion
@@ -252,7 +253,7 @@ class CanDecoderStats:
     error_frames: int = 0  # CAN error frames the interface reported (bus errors)
 
     @property
-    def sequence_errors(self) -> int:
+    def alive_errors(self) -> int:
         """Alive counter errors that dropped a frame."""
         return self.alive_repeats + self.alive_jumps
 
@@ -263,7 +264,8 @@ class CanDecoderStats:
             crc_errors=self.crc_errors,
             framing_errors=framing,
             seq_gaps=self.seq_gaps,
-            sequence_errors=self.sequence_errors,
+            seq_repeats=self.seq_repeats,
+            alive_errors=self.alive_errors,
             lost_frames=self.lost_frames,
             incomplete_messages=self.incomplete_messages,
             other_errors=self.out_of_range + self.unknown_motions,
@@ -271,7 +273,7 @@ class CanDecoderStats:
             foreign_frames=self.unknown_ids,
             frames_rejected=self.crc_errors
             + framing
-            + self.sequence_errors
+            + self.alive_errors
             + self.out_of_range
             + self.unknown_motions,
         )
@@ -387,6 +389,9 @@ class CanDecoder:
         if spec.cls is SensorFrame and _sensor_problem(pending.values) is not None:
             self.stats.out_of_range += 1
             return None
-        self.stats.seq_gaps += self._seqs[spec.msg_type].observe(seq)
+        tracker = self._seqs[spec.msg_type]
+        repeats = tracker.repeats
+        self.stats.seq_gaps += tracker.observe(seq)
+        self.stats.seq_repeats += tracker.repeats - repeats
         self.stats.messages_ok += 1
         return _build_message(spec, pending.values)

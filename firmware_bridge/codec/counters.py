@@ -4,7 +4,9 @@ Each codec keeps its own detailed statistics (:class:`~.serial_decoder.DecoderSt
 :class:`~.can_codec.CanDecoderStats`, their names fixed by the wire docs) and
 says once, beside them, how they map onto :class:`DecoderCounters`. The host's
 links, the emulated device's report and the HIL summary read only these
-names, so one fault is counted under the same name on either wire.
+names, so one fault is counted under the same name on either wire. The
+counter table of docs/protocol.md names every one of them, and a test holds
+the table and these fields together.
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ class DecoderCounters:
     crc_errors: int = 0
     framing_errors: int = 0  # serial: bad COBS/short frames; CAN: bad DLC/remote/FD, error frames
     seq_gaps: int = 0  # messages missing by their seq numbers, per type
-    sequence_errors: int = 0  # serial: repeated seq; CAN: alive counter repeated or jumped
+    seq_repeats: int = 0  # messages delivered with the seq of the previous one of their type
+    alive_errors: int = 0  # CAN: frames dropped for their alive counter (repeated or jumped)
     lost_frames: int = 0  # serial: = seq_gaps; CAN: CAN frames missing by alive counter
     incomplete_messages: int = 0  # CAN: multi-frame messages dropped for a bad/missing part
     other_errors: int = 0  # bad version/type/length/value, oversize, out-of-range fields

@@ -81,7 +81,7 @@ class DecoderStats:
             crc_errors=self.crc_errors,
             framing_errors=self.framing_errors,
             seq_gaps=self.seq_gaps,
-            sequence_errors=self.seq_repeats,
+            seq_repeats=self.seq_repeats,
             lost_frames=self.seq_gaps,
             other_errors=(
                 self.bad_versions

@@ -282,7 +282,7 @@ class DeviceEmulator:
             elif type(m) is Heartbeat:
                 self.counts.heartbeats_received += 1
             else:
-                self.counts.unexpected_messages += 1
+                self.counts.unexpected_received += 1
         return commands
 
     def _obey(self, command: MotorCommand, now: float) -> bool:

@@ -49,7 +49,7 @@ class FrameCounts:
     stale_commands: int = 0  # ignored: a non-STOP answering no current frame
     repeated_commands: int = 0  # ignored: a non-STOP repeating the last applied seq
     heartbeats_received: int = 0
-    unexpected_messages: int = 0  # valid messages a device does not expect
+    unexpected_received: int = 0  # valid messages of the device's own direction
     lost_exchanges: int = 0  # lockstep: frames sent but not answered in time
     exchanges_without_host: int = 0  # lockstep: exchanges skipped, no host listening
     world_steps: int = 0

@@ -151,12 +151,12 @@ class LinkCounters(DecoderCounters):
     serial and CAN links.
     """
 
-    frames_sent: int = 0  # messages sent (a CAN message may be several CAN frames)
-    frames_received: int = 0  # valid messages received, any type
+    messages_sent: int = 0  # a CAN message may be several CAN frames
+    messages_received: int = 0  # valid messages received, any type
     sensor_frames: int = 0
     heartbeats_received: int = 0
     statuses_received: int = 0
-    unexpected_received: int = 0  # valid messages a host does not expect (MotorCommand)
+    unexpected_received: int = 0  # valid messages of the host's own direction (MotorCommand)
     recv_timeouts: int = 0  # recv() calls that returned None
 
 
@@ -164,8 +164,8 @@ class LinkCounters(DecoderCounters):
 class _Tally:
     """The link's own counts, named as the LinkCounters fields they fill."""
 
-    frames_sent: int = 0
-    frames_received: int = 0
+    messages_sent: int = 0
+    messages_received: int = 0
     sensor_frames: int = 0
     heartbeats_received: int = 0
     statuses_received: int = 0
@@ -208,7 +208,7 @@ class Link(abc.ABC):
         numbered = dataclasses.replace(message, seq=seq % SEQ_MODULO)
         self._guarded("send", self._send_internal, numbered, _checked_timeout(timeout))
         self._next_seq[type(message)] = seq
-        self._tally.frames_sent += 1
+        self._tally.messages_sent += 1
 
     def arm(self, answers_seq: int | None = None, timeout: float = DEFAULT_SEND_TIMEOUT_S) -> None:
         """Arm the device: a STOP, the first thing to send after opening the link.
@@ -251,7 +251,7 @@ class Link(abc.ABC):
             message = self._guarded("recv", self._recv_internal, remaining)
             if message is not None:
                 self.last_rx_s = time.monotonic()
-                self._tally.frames_received += 1
+                self._tally.messages_received += 1
                 if isinstance(message, SensorFrame):
                     self._tally.sensor_frames += 1
                     self._last_sensor_seq = message.seq

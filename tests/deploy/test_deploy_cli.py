@@ -89,7 +89,7 @@ def test_normal_run_against_the_emulator_on_a_pty(link_kind, model, request, tmp
         run_against_emulator(tmp_path, "--model", model_path, "--link", url,
                              "--max-steps", 300, "--telemetry", tel, "--summary", summ)  # fmt: skip
     s = json.loads(summ.read_text())
-    assert (s["stop_reason"], s["cycles"], s["frames_invalid"]) == ("max_steps", 300, 0)
+    assert (s["stop_reason"], s["cycles"], s["frames_faulted"]) == ("max_steps", 300, 0)
     assert s["crc_errors"] == 0
     emu = json.loads(emu_summary.read_text())["frames"]
     if link_kind == "serial":
@@ -141,7 +141,7 @@ def test_normal_run_over_can_virtual_in_process(synthetic_table):
     # device applies whatever its sequence number
     assert emu_summary["frames"]["commands_applied"] == 202
     # (Watchdog trips are not asserted: on a loaded box the two threads share one GIL.)
-    assert loop.stats.frames_invalid == 0 and loop.stats.frames_lost == 0
+    assert loop.stats.frames_faulted == 0 and loop.stats.frames_lost == 0
 
 
 def test_watchdog_stops_the_car_while_the_emulator_stalls(synthetic_table, tmp_path):

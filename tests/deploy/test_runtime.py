@@ -96,7 +96,7 @@ def test_invalid_frames_are_counted_and_never_acted_on():
     loop, _, policy = run_loop(port, limits=RunLimits(max_steps=3))
     assert len(policy.seen) == 3
     assert [c.answers_seq for c in port.commands() if c.action != Action.STOP] == [1, 3, 5]
-    assert loop.stats.frames_invalid == 1
+    assert loop.stats.frames_faulted == 1
     assert loop.stats.frames_lost == 1  # seq 4 never arrived
 
 

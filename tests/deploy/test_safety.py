@@ -41,7 +41,7 @@ def test_frames_that_keep_arriving_invalid_still_trip_the_watchdog():
         script += [("silence", 0.005), frame(seq, status=stuck)]
     port = FakePort([*script, frame(32)])
     loop, _, policy = run_loop(port, limits=RunLimits(max_steps=2))
-    assert loop.stats.frames_invalid == 30
+    assert loop.stats.frames_faulted == 30
     assert len(policy.seen) == 2
     (trip,) = loop.watchdog.trips
     assert trip.silent_s >= FAST.watchdog_timeout_s

@@ -49,11 +49,11 @@ def test_status_line_reports_rate_latency_and_counters(caplog):
 def test_link_counters_are_summed_over_every_link_under_their_typed_names():
     stats = RunStats()
     first, second = FakeLink([], []), FakeLink([], [])
-    second.counters = LinkCounters(crc_errors=1, framing_errors=3, frames_received=7)
+    second.counters = LinkCounters(crc_errors=1, framing_errors=3, messages_received=7)
     stats.link_closed(first)
     total = stats.link_counters(second)
     assert total == add_counters(first.counters, second.counters)
-    assert (total.crc_errors, total.framing_errors, total.frames_received) == (3, 3, 7)
+    assert (total.crc_errors, total.framing_errors, total.messages_received) == (3, 3, 7)
     assert stats.link_counters(None) == first.counters  # closed links only
 
 
@@ -107,7 +107,7 @@ def test_input_without_a_valid_frame_is_named_a_wrong_port_or_baud(caplog):
 
 def test_the_status_line_counts_framing_errors_and_discarded_bytes():
     stats = RunStats()
-    counters = LinkCounters(framing_errors=42, bytes_discarded=13616, frames_received=5)
+    counters = LinkCounters(framing_errors=42, bytes_discarded=13616, messages_received=5)
     line, noise_only = stats.status_line(10.0, counters, 0, 0)
     assert not noise_only  # valid messages came too
     assert "framing errors 42" in line and "bytes discarded 13616" in line

@@ -108,14 +108,15 @@ def test_summary_counts_gaps_but_not_across_outages(tmp_path):
             if i == 4:
                 tel.write_event(0.1, "watchdog_trip", since_s=0.04)
                 tel.write_event(0.55, "watchdog_clear", stopped_s=0.45)
-        tel.write_event(0.6, "invalid_frame", seq=202, reason="status")
+        tel.write_event(0.6, "faulted_frame", seq=202, reason="status")
+        tel.write_event(0.6, "invalid_frame", seq=203, reason="status")  # an older runtime's name
         tel.write_event(0.61, "end", cycles=7)
     s = summarize(read_telemetry(path).runs[0])
     assert s.cycles == 7
     assert s.frames_missing == 2
     assert s.watchdog_trips == 1
     assert s.watchdog_stopped_s == pytest.approx(0.45)
-    assert s.invalid_frames == 1
+    assert s.faulted_frames == 2
     assert s.action_counts == {"FORWARD": 0, "STOP": 1, "LEFT": 6, "RIGHT": 0}
     assert s.min_range_m == pytest.approx(0.5)
     assert s.end["cycles"] == 7

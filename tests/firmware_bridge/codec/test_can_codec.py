@@ -235,7 +235,7 @@ def test_alive_counter_advances_per_id_and_wraps():
         assert {f.data[1] & 0x0F for f in frames} == {seq % ALIVE_MODULO}
         delivered += [decoder.feed(f) for f in frames][-1] is not None
     assert delivered == 2 * ALIVE_MODULO + 3
-    assert decoder.stats.sequence_errors == 0 and decoder.stats.lost_frames == 0
+    assert decoder.stats.alive_errors == 0 and decoder.stats.lost_frames == 0
 
 
 # -- corrupted frames ---------------------------------------------------------------

@@ -59,7 +59,7 @@ def test_can_link_round_trip_on_a_virtual_bus(virtual_device):
         counters = link.counters
     assert got[0] == MotorCommand(2, 300, 700, answers_seq=0, seq=0)
     assert isinstance(got[1], Heartbeat) and got[1].uptime_ms < 10_000
-    assert (counters.frames_sent, counters.frames_received, counters.sensor_frames) == (2, 3, 1)
+    assert (counters.messages_sent, counters.messages_received, counters.sensor_frames) == (2, 3, 1)
 
 
 def test_can_link_counts_a_corrupted_frame_and_drops_that_sweep(virtual_device):
@@ -174,7 +174,7 @@ def test_slcan_link_talks_to_an_adapter_in_another_process():
             link.recv(timeout=0.05)
         assert link.last_status == DeviceStatus(0x0100, 0, 0, 0, 0, 3)
         assert link.counters.heartbeats_received == 1
-        assert link.counters.crc_errors == link.counters.sequence_errors == 0
+        assert link.counters.crc_errors == link.counters.alive_errors == 0
         proc.kill()  # the adapter is unplugged: its pty goes away
         proc.wait(timeout=10)
         with pytest.raises(LinkError, match="went away"):

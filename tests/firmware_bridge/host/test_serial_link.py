@@ -89,9 +89,9 @@ def test_serial_link_round_trips_commands_and_sensor_frames(pty_pair):
     assert [m.seq for m in device.received if isinstance(m, MotorCommand)] == [0, 1, 2]
     assert [type(m) for m in device.received][-1] is Heartbeat
     assert device.received[-1].seq == 0
-    assert (counters.frames_sent, counters.sensor_frames) == (4, 3)
+    assert (counters.messages_sent, counters.sensor_frames) == (4, 3)
     assert (counters.statuses_received, counters.heartbeats_received) == (1, 1)
-    assert counters.frames_received == 5
+    assert counters.messages_received == 5
 
 
 def test_serial_link_counts_garbage_and_corrupt_frames(pty_pair):
@@ -152,7 +152,7 @@ def test_pyserial_url_loopback_counts_heartbeats_and_unexpected_messages():
         assert link.last_heartbeat is not None and link.last_heartbeat.seq == 0
     assert counters.heartbeats_received == 1
     assert counters.unexpected_received == 1
-    assert counters.frames_received == 2 and counters.sensor_frames == 0
+    assert counters.messages_received == 2 and counters.sensor_frames == 0
 
 
 def test_unplugged_serial_device_makes_recv_and_send_raise_link_error(pty_pair):
@@ -174,7 +174,7 @@ def test_device_that_stops_reading_makes_send_fail_instead_of_hang(pty_pair):
         for _ in range(100_000):
             link.send(MotorCommand(0, 0, 0, 0), timeout=0.05)
     assert link.closed
-    assert 0 < link.counters.frames_sent < 100_000
+    assert 0 < link.counters.messages_sent < 100_000
 
 
 def test_close_is_idempotent_and_a_closed_link_refuses_work(pty_pair):
@@ -201,7 +201,7 @@ def test_send_rejects_bad_messages_and_timeouts(pty_pair):
         with pytest.raises(ConfigError, match="timeout"):
             link.recv(timeout=-1)
         assert not link.closed  # bad input does not kill the link
-        assert link.counters.frames_sent == 0
+        assert link.counters.messages_sent == 0
 
 
 # -- arming the device --------------------------------------------------------------------
