@@ -2,7 +2,8 @@
 
 Each cycle receives a sensor frame, validates it, asks the policy for an
 action and sends a MOTOR_COMMAND answering that frame's sequence number, with
-the duty the car config gives for the action. When the policy is stuck, the
+the duty the car config gives for the action; a frame that reports a broken
+sensor is answered with STOP. When the policy is stuck, the
 recovery manoeuvres (:mod:`echodrive.deploy.recovery`) choose the motion
 instead: turn on the spot, back up, wait. Around that core:
 
@@ -297,9 +298,19 @@ class ControlLoop:
         self._event("recovery", step=kind, phase=phase, reason=reason)
 
     def _on_faulted_frame(self, frame: SensorFrame, fault: FrameFault) -> None:
+        """A valid frame the policy must not drive on: answer it with STOP at once.
+
+        The device then stops within the cycle instead of driving on its last
+        command until a watchdog runs out, and the STOPs keep its watchdog fed.
+        The host's watchdog still judges: only a frame it drives on clears it.
+        """
         self.stats.frames_faulted += 1
-        log.debug("faulted sensor frame seq %d (%s): not acted on", frame.seq, fault.name)
+        log.debug("faulted sensor frame seq %d (%s): answered with STOP", frame.seq, fault.name)
         self._event("faulted_frame", seq=frame.seq, reason=fault.name.lower())
+        if self.recovery is not None:
+            self._reset_recovery("sensor fault")
+        self._answer_seq = frame.seq
+        self._send_stop("faulted frame")
         self._check_watchdog(self.now_s())
 
     # -- safety ----------------------------------------------------------------

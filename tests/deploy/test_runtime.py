@@ -90,12 +90,17 @@ def test_each_command_answers_its_frame_with_the_cars_trimmed_inverted_duty():
     assert 0 <= s["latency_us_p50"] <= s["latency_us_p99"]
 
 
-def test_invalid_frames_are_counted_and_never_acted_on():
-    bad = frame(2, status=(0, 0, 0, int(SensorStatus.STALE), 0, 0, 0))
+@pytest.mark.parametrize("fault", [SensorStatus.STALE, SensorStatus.TIMEOUT])
+def test_faulted_frames_are_counted_answered_with_stop_and_never_driven_on(fault):
+    """The leftmost sensor (no echo) reports the fault: a frame the codec accepts."""
+    bad = frame(2, status=(0,) * 6 + (int(SensorStatus.NO_ECHO | fault),))
     port = FakePort([frame(1), bad, frame(3), frame(5)])
     loop, _, policy = run_loop(port, limits=RunLimits(max_steps=3))
     assert len(policy.seen) == 3
-    assert [c.answers_seq for c in port.commands() if c.action != Action.STOP] == [1, 3, 5]
+    answers = [(c.action, c.answers_seq) for c in port.commands()]
+    assert [a for m, a in answers if m != Action.STOP] == [1, 3, 5]
+    # The STOP answering the faulted frame comes before the next frame's command.
+    assert answers.index((Action.STOP, 2)) < answers.index((Action.FORWARD, 3))
     assert loop.stats.frames_faulted == 1
     assert loop.stats.frames_lost == 1  # seq 4 never arrived
 
