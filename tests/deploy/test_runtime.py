@@ -6,8 +6,10 @@ test_stats.py, whole runs of ``echodrive run`` in test_deploy_cli.py.
 
 from __future__ import annotations
 
+import json
 import threading
 import time
+from importlib import resources
 
 import numpy as np
 import pytest
@@ -18,6 +20,7 @@ from echodrive.deploy.recovery import RecoveryConfig
 from echodrive.deploy.runtime import ControlLoop, FrameFault, RunLimits, StopReason, frame_ranges_m
 from echodrive.deploy.telemetry import TelemetryWriter, read_telemetry
 from echodrive.deploy.telemetry_report import summarize
+from echodrive.firmware_bridge.codec.serial_codec import decode_frame
 from echodrive.firmware_bridge.messages import NO_ECHO_MM, ResetCause, SensorFrame, SensorStatus
 from echodrive.layout import NO_ECHO_M, Action, Motion
 
@@ -88,6 +91,25 @@ def test_each_command_answers_its_frame_with_the_cars_trimmed_inverted_duty():
     assert s["cycles"] == 300 and s["frames_received"] == 300
     assert s["crc_errors"] == 2  # the link's own counter, reported
     assert 0 <= s["latency_us_p50"] <= s["latency_us_p99"]
+
+
+HOST_SWEEP_RULE = json.loads(
+    resources.files("echodrive.firmware_bridge.codec").joinpath("test_vectors.json").read_text()
+)["host_sweep_rule"]
+
+
+@pytest.mark.parametrize("vector", HOST_SWEEP_RULE["sweeps"], ids=lambda v: v["name"])
+def test_host_sweep_rule_vector_is_a_valid_frame_the_host_drives_on_or_stops_for(vector):
+    message = decode_frame(bytes.fromhex(vector["frame_hex"]))
+    assert message == SensorFrame(**{k: tuple(v) if isinstance(v, list) else v
+                                     for k, v in vector["fields"].items()})  # fmt: skip
+    fault = frame_ranges_m(message, np.zeros(7, dtype=np.float32))
+    assert ("drive" if fault is None else "stop") == vector["host"]
+    if fault is not None:
+        port = FakePort([message, frame(message.seq + 1)])
+        loop, _, policy = run_loop(port, limits=RunLimits(max_steps=1))
+        assert (Action.STOP, message.seq) in [(c.action, c.answers_seq) for c in port.commands()]
+        assert len(policy.seen) == 1 and loop.stats.frames_faulted == 1
 
 
 @pytest.mark.parametrize("fault", [SensorStatus.STALE, SensorStatus.TIMEOUT])

@@ -3,7 +3,9 @@ emulator's step budget that leaves no sweep unanswered at the end of a run."""
 
 from __future__ import annotations
 
+import json
 import time
+from importlib import resources
 
 import pytest
 import serial
@@ -17,10 +19,36 @@ from echodrive.firmware_bridge.messages import MotorCommand, SensorFrame
 from echodrive.layout import Action, Motion
 
 FORWARD, STOP = int(Action.FORWARD), int(Action.STOP)
+COMMAND_RULE = json.loads(
+    resources.files("echodrive.firmware_bridge.codec").joinpath("test_vectors.json").read_text()
+)["command_rule"]
 
 
 def cmd(action: int, answers: int, seq: int, duty: tuple[int, int] = (500, 500)) -> MotorCommand:
     return MotorCommand(action, *duty, answers_seq=answers, seq=seq)
+
+
+@pytest.mark.parametrize("scenario", COMMAND_RULE["scenarios"], ids=lambda s: s["name"])
+def test_command_rule_vector_gives_its_verdicts(scenario):
+    """The vectors a third party's device checks its command rule against."""
+    f = CommandFilter()
+    verdicts = []
+    for step in scenario["steps"]:
+        if "sweep_sent" in step:
+            f.sent(step["sweep_sent"])
+        else:
+            verdicts.append(f.judge(MotorCommand(**step["command"])).value)
+    assert verdicts == [step["verdict"] for step in scenario["steps"] if "command" in step]
+
+
+def test_command_rule_vectors_reach_every_verdict():
+    verdicts = {
+        step["verdict"]
+        for s in COMMAND_RULE["scenarios"]
+        for step in s["steps"]
+        if "verdict" in step
+    }
+    assert verdicts == {v.value for v in Verdict}
 
 
 def test_stop_is_always_applied_and_means_zero_duty():
