@@ -10,6 +10,7 @@
 #   make STALL_TEST=1             test build with the deliberate stall trigger, in build-stall/
 #   make fil                      the simavr firmware-in-the-loop harness, build-host/fil_harness
 #   make codec-test               the host-compiled codec test program, build-host/codec_vectors
+#   make command-rule-test        the command rule on a fake board, build-host/command_rule
 #   make arduino                  copy the sources into the Arduino sketch folder
 #                                 (SKETCH_OUT=DIR: a copy of the whole sketch there)
 #   make clean
@@ -68,7 +69,7 @@ SKETCH_OUT ?= $(SKETCH)
 SKETCH_SRC := src/app.c src/app.h src/board.h src/board_avr.c src/board_config.h \
               src/codec.c src/codec.h src/device.c src/device.h
 
-.PHONY: all size flash fuses fil codec-test arduino clean
+.PHONY: all size flash fuses fil codec-test command-rule-test arduino clean
 
 all: $(ELF) $(BUILD)/echodrive.hex
 
@@ -103,6 +104,12 @@ codec-test: $(HOST_BUILD)/codec_vectors
 
 $(HOST_BUILD)/codec_vectors: test/codec_vectors.c src/codec.c src/codec.h | $(HOST_BUILD)
 	$(HOSTCC) $(HOST_CFLAGS) -Isrc test/codec_vectors.c src/codec.c -o $@
+
+command-rule-test: $(HOST_BUILD)/command_rule
+
+$(HOST_BUILD)/command_rule: test/command_rule.c src/device.c src/codec.c src/device.h src/codec.h \
+                            src/board.h src/board_config.h | $(HOST_BUILD)
+	$(HOSTCC) $(HOST_CFLAGS) -Isrc test/command_rule.c src/device.c src/codec.c -o $@
 
 arduino: $(SKETCH_SRC)
 	mkdir -p $(SKETCH_OUT)/src
