@@ -3,6 +3,9 @@ N sweeps, then reads TIMEOUT (the emulator's run of it is in test_emulator.py)."
 
 from __future__ import annotations
 
+import json
+from importlib import resources
+
 from echodrive.firmware_bridge.device.echo_hold import HeldReadings
 from echodrive.firmware_bridge.device.fault_spec import parse_fault_spec
 from echodrive.firmware_bridge.fields import HELD_BIT, NO_ECHO_BIT
@@ -46,3 +49,19 @@ def test_miss_is_a_fault_spec_item():
     spec = parse_fault_spec("miss=0.05,seed=3")
     assert spec.miss_p == 0.05 and spec.sensors_faulty
     assert parse_fault_spec(spec.to_string()) == spec
+
+
+def test_the_held_then_timeout_stream_vector_is_what_the_device_rule_sends():
+    """The vector a device maker reads the rule from, sweep by sweep: sensor 4
+    measures, misses three pings (N = 2), then measures again."""
+    vectors = resources.files("echodrive.firmware_bridge.codec").joinpath("test_vectors.json")
+    (vector,) = [
+        v for v in json.loads(vectors.read_text())["streams"]
+        if v["name"] == "missed_pings_held_then_timeout"
+    ]  # fmt: skip
+    hold = HeldReadings(max_held_sweeps=2)
+    measured = {0: 2210, 4: 1980}  # sweep index -> what sensor 4 measures; the rest miss
+    for i, message in enumerate(vector["messages"]):
+        got = sweep(hold, measured.get(i, 1234), i not in measured, sensor=4)
+        fields = message["fields"]
+        assert got == (fields["ranges_mm"][4], fields["status"][4]), i
