@@ -143,7 +143,7 @@ import json, sys
 s = json.load(open(sys.argv[1]))
 assert s["stop_reason"] == "max_steps" and s["cycles"] == 100 and s["error"] is None, s
 print(f'{s["cycles"]} cycles at {s["cycle_rate_hz"]:.0f} Hz, p99 {s["latency_us_p99"]:.0f} us, '
-      f'{s["frames_invalid"]} invalid')
+      f'{s["frames_faulted"]} faulted')
 EOF
 )" || rc=1
         if [[ "$rc" == 0 ]]; then

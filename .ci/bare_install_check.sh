@@ -110,7 +110,7 @@ import json, sys
 s = json.load(open(sys.argv[1]))
 assert s["stop_reason"] == "duration" and s["cycles"] > 0 and s["error"] is None, s
 print(f'{sys.argv[2]}: {s["cycles"]} cycles in {s["duration_s"]:.1f} s, '
-      f'{s["frames_lost"]} frames lost, {s["frames_invalid"]} invalid, exit 0')
+      f'{s["frames_lost"]} frames lost, {s["frames_faulted"]} faulted, exit 0')
 EOF
 )" || fail "the summary of $name is not a clean run"
     echo "$figure"
