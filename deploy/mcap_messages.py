@@ -98,7 +98,7 @@ LOG_DEFINITION = _definition(
 LOG_INFO, LOG_WARN = 20, 30
 #: Events shown as warnings in a Log panel; every other kind is INFO.
 WARNING_EVENTS = frozenset(
-    {"watchdog_trip", "link_lost", "link_wait", "invalid_frame", "device_reset", "estop"}
+    {"watchdog_trip", "link_lost", "link_wait", "faulted_frame", "invalid_frame", "device_reset", "estop"}
 )
 
 TF_TYPE = "tf2_msgs/msg/TFMessage"

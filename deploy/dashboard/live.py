@@ -83,7 +83,7 @@ class LiveState:
             "url": loop.url,
             "counters": dataclasses.asdict(counters),
             "frames_lost": loop.stats.frames_lost,
-            "frames_invalid": loop.stats.frames_invalid,
+            "frames_faulted": loop.stats.frames_faulted,
             "cycles": loop.stats.cycles,
             "watchdog_trips_host": len(loop.watchdog.trips),
             "watchdog_device": None if status is None else int(status.watchdog),

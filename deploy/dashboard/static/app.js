@@ -56,7 +56,7 @@ function render(s) {
   const dev = link.watchdog_device;
   $("watchdog").textContent = `${link.watchdog_trips_host ?? "-"} / ${dev === null || dev === undefined ? "-" : dev ? "tripped" : "ok"}`;
   const c = link.counters || {};
-  $("frames").textContent = `${link.frames_lost ?? "-"} / ${(c.crc_errors ?? 0) + (c.framing_errors ?? 0)} / ${link.frames_invalid ?? "-"}`;
+  $("frames").textContent = `${link.frames_lost ?? "-"} / ${(c.crc_errors ?? 0) + (c.framing_errors ?? 0)} / ${link.frames_faulted ?? "-"}`;
   $("reconnects").textContent = link.reconnects ?? "-";
   $("recovery").textContent = link.recovery === null || link.recovery === undefined ? "off" : link.recovery;
   const refused = Object.values((s.page || {}).refused || {}).reduce((a, b) => a + b, 0);
