@@ -352,9 +352,15 @@ class ControlLoop:
         log.debug("STOP sent (%s)", why)
 
     def _supervise(self) -> None:
-        """The live page's changes go to the telemetry; an e-stop's STOP goes out at once."""
+        """The live page's changes go to the telemetry; an e-stop's STOP goes out at once.
+
+        An e-stop or a change of who drives ends any recovery manoeuvre: what it
+        counted and turned no longer describes the car.
+        """
         for kind, fields in self._supervisor.tick(self):
             self._event(kind, **fields)
+            if self.recovery is not None and kind in ("estop", "mode"):
+                self._reset_recovery(f"live page {kind}")
             if kind == "estop" and fields["latched"] and self._link is not None:
                 self._send_stop("estop")
 

@@ -252,3 +252,38 @@ def test_a_reconnect_ends_a_manoeuvre_and_restarts_the_count():
     assert before[9:12] == [Motion.SPIN_LEFT] * 3  # spinning when the port vanished
     assert after[:9] == [Motion.STOP] * 9 and after[9] == Motion.SPIN_LEFT  # counted afresh
     assert loop.stats.recoveries == 2
+
+
+class _PausingPage:
+    """A live page stand-in that pauses the car after ``after`` cycles (one mode event)."""
+
+    def __init__(self, after: int) -> None:
+        self.after, self.cycles, self.paused, self._said = after, 0, False, False
+
+    def command(self, motion, left, right):
+        return (int(Motion.STOP), 0, 0) if self.paused else (motion, left, right)
+
+    def observe(self, *args) -> None:
+        self.cycles += 1
+        self.paused = self.paused or self.cycles >= self.after
+
+    def tick(self, loop):
+        if self.paused and not self._said:
+            self._said = True
+            return [("mode", {"from": "policy", "to": "paused"})]
+        return []
+
+
+def test_a_pause_from_the_live_page_ends_the_recovery(tmp_path):
+    script = [frame(i, near_mm=400) for i in range(1, 21)]
+    path = tmp_path / "t.jsonl"
+    page = _PausingPage(after=12)
+    with TelemetryWriter(path, {"model": "fake"}) as tel:
+        loop = ControlLoop(WallPolicy(), "fake:", CarConfig(timing=FAST), FakePort(script),
+                           telemetry=tel, recovery=RECOVERY, supervisor=page)  # fmt: skip
+        with loop:
+            loop.run(threading.Event(), RunLimits(max_steps=14))
+    assert loop.recovery.phase[0] == 0  # the spin that started at cycle 10 is over
+    run = read_telemetry(path).runs[0]
+    events = [(e["step"], e["reason"]) for e in run.events if e["kind"] == "recovery"]
+    assert events == [("start", "blocked"), ("end", "live page mode")]
