@@ -1,6 +1,7 @@
 """The live page in a real browser (headless chromium, driven by selenium) against
 ``echodrive run --web`` and a device on a pty: what the person sees, and what the
-device gets when they press the buttons.
+device gets when they press the buttons; and against ``echodrive hil --web``, where
+the page watches, drives and stops the emulated car.
 
 The device offers a sensor frame every 50 ms, its front reading a function of
 the frame's number, and keeps the time of every command it gets on the
@@ -15,6 +16,7 @@ import shutil
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from run_process import front_mm, web_runtime
 
@@ -180,3 +182,74 @@ def test_a_gamepads_left_stick_drives_in_manual_mode(car):
         assert not [c for c in device.since(t1 + 0.5) if c.action == Motion.MANUAL]
     finally:
         driver.quit()
+
+
+def test_the_page_watches_drives_and_stops_the_emulated_car(synthetic_onnx, tmp_path):
+    """``echodrive hil --web`` in real time: in the browser, the sonar view shows the
+    emulator's sweeps as the runtime received them, the keyboard spins the emulated
+    car in manual mode, and the car stops when the page goes."""
+    import subprocess
+    import sys
+
+    from echodrive.testing.cli import cli_env
+
+    out = tmp_path / "hil"
+    cmd = [sys.executable, "-m", "echodrive", "hil", "--model", str(synthetic_onnx), "--realtime",
+           "--steps", "100000", "--web", "127.0.0.1:0", "--out", str(out)]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env=cli_env())  # fmt: skip
+    driver = None
+    try:
+        url = proc.stderr.readline().strip()
+        assert url.startswith("http://127.0.0.1:"), url
+        driver = _browser()
+        driver.get(url)
+        # The emulator loads the simulator's kernels before it sweeps.
+        _wait(lambda: (_state(driver) or {}).get("cycle"), timeout_s=120.0, what="a first sweep")
+        seen = {}
+        for _ in range(10):
+            cycle = _state(driver)["cycle"]
+            seen[cycle["seq"]] = cycle["ranges_m"]
+            time.sleep(0.05)
+        assert driver.find_element("id", "link-state").text == "connected"
+
+        def spread(seconds: float) -> float:
+            fronts, until = [], time.monotonic() + seconds
+            while time.monotonic() < until:
+                fronts.append([4.0 if r is None else r for r in _state(driver)["cycle"]["ranges_m"]])
+                time.sleep(0.05)
+            return float(np.ptp(np.array(fronts), axis=0).max())
+
+        driver.find_element("css selector", "[data-mode=paused]").click()
+        _wait(lambda: _state(driver)["controls"]["mode"] == "paused")
+        standing = spread(1.5)
+        driver.find_element("css selector", "[data-mode=manual]").click()
+        _wait(lambda: _state(driver)["controls"]["mode"] == "manual")
+        keys = webdriver.ActionChains(driver).key_down("a")  # turn left on the spot
+        keys.perform()
+        _wait(lambda: _state(driver)["cycle"]["motion"] == "MANUAL", what="a MANUAL command")
+        spinning = spread(1.5)
+        assert spinning > max(0.3, 3 * standing), (standing, spinning)
+        assert _script_errors(driver) == []
+        driver.execute_script("location.href = 'about:blank';")  # the page goes, A still held
+        driver.quit()
+        driver = None
+        time.sleep(1.5)
+    finally:
+        if driver is not None:
+            driver.quit()
+        proc.terminate()
+        proc.wait(timeout=60)
+        proc.stderr.close()
+    run = read_telemetry(out / "telemetry.jsonl").runs[0]
+    # The page showed what the runtime received, sweep for sweep.
+    for seq, ranges in seen.items():
+        (row,) = np.flatnonzero(run.seq == seq)
+        page = np.array([4.0 if r is None else r for r in ranges])
+        got = np.where(np.isfinite(run.ranges_m[row]), run.ranges_m[row], 4.0)
+        np.testing.assert_allclose(np.minimum(page, 4.0), np.minimum(got, 4.0), atol=1e-3)
+    # Once the page was gone, the dead man turned every command into STOP.
+    manual = np.flatnonzero(run.motions == Motion.MANUAL)
+    assert manual.size > 5
+    after = run.motions[manual[-1] + 1 :]
+    assert after.size >= 5 and set(after.tolist()) == {Motion.STOP}
