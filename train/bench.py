@@ -7,7 +7,9 @@ many training-seed episodes in the same three readings (``metrics.py``),
 evaluates every greedy policy on held-out seeds, writes PNG plots and prints
 one JSON object. ``--train-seeds 0,1,2`` trains every learner once per seed
 and adds the mean and spread of the headline figures. Tables go to stderr
-with ``--json`` so stdout stays one JSON object.
+with ``--json`` so stdout stays one JSON object. ``--reuse`` evaluates the
+runs a stopped bench already finished under ``--out`` instead of training
+them again.
 """
 
 from __future__ import annotations
@@ -74,6 +76,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--sensor-scenario",
         default=SENSOR_SCENARIO,
         help=f"also evaluate every learner here (default {SENSOR_SCENARIO}; 'none' skips it)",
+    )
+    parser.add_argument(
+        "--reuse",
+        action="store_true",
+        help="evaluate the runs already finished under --out instead of training them again "
+        "(a bench that was stopped goes on where it was)",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -145,6 +153,23 @@ def _train_all(
                 proc.kill()
                 proc.wait()
     return summaries
+
+
+def _finished_run(folder: Path, algo: str, seed: int, iterations: int) -> dict[str, Any]:
+    """The summary of a run ``--reuse`` evaluates as it is; ConfigError unless it is the
+    finished training of ``algo`` with ``seed`` for ``iterations`` episodes."""
+    from echodrive.errors import ConfigError
+
+    path = folder / "summary.json"
+    try:
+        summary = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{path}: not a finished run to reuse ({exc})") from None
+    want = {"algo": algo, "seed": seed, "iterations": iterations, "complete": True}
+    got = {k: summary.get(k) if isinstance(summary, dict) else None for k in want}
+    if got != want:
+        raise ConfigError(f"{path}: is {got}, the bench needs {want}; choose a new --out")
+    return {**summary, "process_wall_s": summary.get("wall_s", 0.0), "reused": True}
 
 
 def score_baseline(
@@ -242,8 +267,13 @@ def run(args: argparse.Namespace) -> int:
     train_seeds = _train_seeds(args)
     jobs = [(a, s, args.out / run_name(a, s, train_seeds)) for s in train_seeds for a in algos]
     taken = [str(folder) for _, _, folder in jobs if folder.exists()]
-    if taken:
-        raise ConfigError(f"{', '.join(taken)}: already exist; choose a new --out")
+    if taken and not args.reuse:
+        raise ConfigError(f"{', '.join(taken)}: already exist; choose a new --out or --reuse")
+    finished = {
+        folder: _finished_run(folder, algo, seed, args.iterations)
+        for algo, seed, folder in jobs
+        if args.reuse and folder.exists()
+    }
     args.out.mkdir(parents=True, exist_ok=True)
 
     free = not args.no_free_drive
@@ -279,7 +309,10 @@ def run(args: argparse.Namespace) -> int:
                     _evaluate, str(folder), False, seeds, free, scen, recovery
                 )
 
-        summaries = _train_all(args, jobs, on_trained)
+        for folder in finished:
+            on_trained(folder)
+        pending = [job for job in jobs if job[2] not in finished]
+        summaries = {**finished, **_train_all(args, pending, on_trained)}
         per_seed: dict[str, list[dict[str, Any]]] = {a: [] for a in algos}
         for algo, _seed, folder in jobs:
             ev, eval_s = evals[folder, DEFAULT_SCENARIO].result()

@@ -12,7 +12,7 @@ ITERATIONS = 12
 
 
 @pytest.fixture(scope="module")
-def bench(tmp_path_factory) -> tuple[dict, str]:
+def bench(tmp_path_factory) -> tuple[dict, str, object]:
     out = tmp_path_factory.mktemp("bench") / "paper"
     proc = run_cli(
         "bench", "paper", "--iterations", ITERATIONS, "--algos", "sarsa", "--out", out,
@@ -21,11 +21,11 @@ def bench(tmp_path_factory) -> tuple[dict, str]:
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout)
     assert json.loads((out / "bench.json").read_text()) == result
-    return result, proc.stderr
+    return result, proc.stderr, out
 
 
 def test_bench_scores_learners_and_baselines_in_every_reading(bench):
-    result, _ = bench
+    result, _, _ = bench
     assert list(result["algorithms"]) == ["sarsa"]
     assert list(result["baselines"]) == ["stop", "random", "rule", "rule+recovery"]
     assert result["baselines"]["rule"]["eval"]["recovery"] is None
@@ -53,7 +53,7 @@ def test_what_each_reading_rewards_a_parked_car(bench):
 
 
 def test_bench_prints_both_tables_beside_the_paper(bench):
-    result, stderr = bench
+    result, stderr, _ = bench
     assert "Table 1" in stderr and "Table 3" in stderr
     assert "0.9690" in stderr  # the paper's SARSA F1 beside ours
     assert "sarsa_f1_progress_ge_0.969" in result["targets"]
@@ -64,3 +64,26 @@ def test_bench_refuses_bad_train_seeds_before_training(tmp_path):
     assert proc.returncode == 2
     assert "--train-seeds" in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "p").exists()
+
+
+def test_reuse_evaluates_the_finished_runs_without_training_again(bench):
+    result, _, out = bench
+    before = (out / "sarsa" / "checkpoint.npz").stat().st_mtime_ns
+    again = run_cli(
+        "bench", "paper", "--iterations", ITERATIONS, "--algos", "sarsa", "--out", out,
+        "--seeds", "10000-10001", "--no-free-drive", "--json", "--reuse",
+    )  # fmt: skip
+    assert again.returncode == 0, again.stderr[-3000:]
+    reused = json.loads(again.stdout)["algorithms"]["sarsa"]
+    first = result["algorithms"]["sarsa"]["eval"]
+    assert {**reused["eval"], "wall_s": None} == {**first, "wall_s": None}
+    assert (reused["tp"], reused["fp"], reused["fn"]) == (
+        result["algorithms"]["sarsa"]["tp"], result["algorithms"]["sarsa"]["fp"],
+        result["algorithms"]["sarsa"]["fn"],
+    )  # fmt: skip
+    assert (out / "sarsa" / "checkpoint.npz").stat().st_mtime_ns == before  # not trained again
+    # A run of another budget is not the one asked for.
+    other = run_cli("bench", "paper", "--iterations", 2 * ITERATIONS, "--algos", "sarsa",
+                    "--out", out, "--no-free-drive", "--reuse")  # fmt: skip
+    assert other.returncode == 2 and "summary.json" in other.stderr
+    assert "Traceback" not in other.stderr

@@ -336,8 +336,14 @@ class MlpSarsaLearner:
 
     @classmethod
     def greedy_policy(cls, model: TrainedModel) -> Callable[[np.ndarray], np.ndarray]:
-        """The network's best action among those the shield allows (ties to the lowest id)."""
+        """The network's best action among those the shield allows (ties to the lowest id).
+
+        Inference runs on one thread: for a batch of a few dozen rows a second
+        thread only waits on the first (38 against 76 us a call for 20 rows, and
+        far worse in a worker beside other processes).
+        """
         net, shield = model.q_network, model.shield
+        torch.set_num_threads(1)
 
         def act(obs: np.ndarray) -> np.ndarray:
             with torch.inference_mode():
