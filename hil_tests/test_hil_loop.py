@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -153,3 +154,52 @@ def test_real_port_loop(real_link, onnx_model, tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     s = json.loads(summ.read_text())
     assert s["cycles"] == 200 and s["frames_lost"] == 0 and s["frames_faulted"] == 0
+
+
+def test_sigterm_ends_a_hil_run_with_both_processes_and_their_summaries(
+    forward_onnx_model, tmp_path, needs_emulator
+):
+    """A desk run stopped with SIGTERM (a closed terminal sends SIGHUP) ends as at its end:
+    the runtime stops the car, both write their summaries, hil prints its own, and
+    neither child is left running."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from echodrive.testing.cli import cli_env
+
+    out = tmp_path / "hil"
+    cmd = [sys.executable, "-m", "echodrive", "hil", "--model", str(forward_onnx_model),
+           "--realtime", "--steps", "100000", "--out", str(out), "--json"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=cli_env())  # fmt: skip
+    try:
+        deadline = time.monotonic() + 180.0  # the emulator loads the simulator's kernels
+        telemetry = out / "telemetry.jsonl"
+        while not (telemetry.exists() and telemetry.read_text().count('"type":"cycle"') >= 20):
+            assert proc.poll() is None, proc.stderr.read()[-2000:]
+            assert time.monotonic() < deadline, "no 20 cycles within 180 s"
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, stderr[-2000:]
+    summary = json.loads(stdout)
+    assert 20 <= summary["steps"] < 100_000
+    run = json.loads((out / "runtime_summary.json").read_text())
+    assert run["stop_reason"] == "requested"
+    assert (out / "emulator_summary.json").exists()
+    left = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            cmdline = (Path("/proc") / pid / "cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if str(out) in cmdline:
+            left.append(cmdline.replace("\0", " "))
+    assert left == [], left

@@ -12,8 +12,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import signal
 import subprocess
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -207,6 +209,21 @@ def register(subparsers) -> None:
     qs.set_defaults(func=quickstart_command)
 
 
+@contextlib.contextmanager
+def _stopped_by_signals():
+    """An Event set on SIGTERM or SIGHUP while the run lasts: the run then ends as at its
+    end, its processes stopped and their summaries kept (by default the signal would end
+    this process alone and leave the emulator and the runtime running)."""
+    stop = threading.Event()
+    wanted = (signal.SIGTERM, signal.SIGHUP)
+    previous = {s: signal.signal(s, lambda _signum, _frame: stop.set()) for s in wanted}
+    try:
+        yield stop
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
 def hil_command(args: argparse.Namespace) -> int:
     from echodrive.hil.run import HilSpec, run_hil
 
@@ -219,7 +236,7 @@ def hil_command(args: argparse.Namespace) -> int:
         workdir = args.out or Path(
             stack.enter_context(tempfile.TemporaryDirectory(prefix="echodrive-hil-"))
         )
-        summary = run_hil(spec, workdir)
+        summary = run_hil(spec, workdir, stack.enter_context(_stopped_by_signals()))
         if args.out is None:
             summary["workdir"] = None  # a temporary folder, removed on return
     if args.json:

@@ -16,6 +16,7 @@ import contextlib
 import json
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -93,8 +94,13 @@ def _load(path: Path) -> dict:
         raise EchodriveError(f"{path}: no readable summary ({exc})") from exc
 
 
-def run_hil(spec: HilSpec, workdir: Path) -> dict:
-    """Run emulator and runtime as two processes; return the merged summary."""
+def run_hil(spec: HilSpec, workdir: Path, stop: threading.Event | None = None) -> dict:
+    """Run emulator and runtime as two processes; return the merged summary.
+
+    ``stop`` set (``echodrive hil`` sets it on SIGTERM and SIGHUP) ends the run
+    early as its end would: the runtime stops the motors and both write their
+    summaries.
+    """
     if not spec.model.is_file():
         raise ConfigError(f"--model {spec.model}: no such file")
     if spec.steps < 1:
@@ -148,7 +154,7 @@ def run_hil(spec: HilSpec, workdir: Path) -> dict:
         open(workdir / "emulator.log", "w") as emu_log,
         open(workdir / "runtime.log", "w") as run_log,
     ):
-        run_rc, emu_rc = _run_pair(spec, emu_cmd, run_cmd, emu_log, run_log)
+        run_rc, emu_rc = _run_pair(spec, emu_cmd, run_cmd, emu_log, run_log, stop)
     if run_rc != 0 or emu_rc != 0:
         raise EchodriveError(
             f"HIL processes failed (runtime exit {run_rc}, emulator exit {emu_rc}):\n"
@@ -157,7 +163,9 @@ def run_hil(spec: HilSpec, workdir: Path) -> dict:
     return merge_summaries(_load(emu_sum), _load(run_sum), time.monotonic() - t0, workdir)
 
 
-def _run_pair(spec: HilSpec, emu_cmd, run_cmd, emu_log, run_log) -> tuple[int | None, int | None]:
+def _run_pair(
+    spec: HilSpec, emu_cmd, run_cmd, emu_log, run_log, stop: threading.Event | None
+) -> tuple[int | None, int | None]:
     """Start the emulator, then the runtime on its port; wait; stop both. Exit codes."""
     emu = run = None
     try:
@@ -168,6 +176,8 @@ def _run_pair(spec: HilSpec, emu_cmd, run_cmd, emu_log, run_log) -> tuple[int | 
             _announce_page(Path(run_log.name), run)
         deadline = time.monotonic() + spec.timeout_s
         while run.poll() is None:
+            if stop is not None and stop.is_set():
+                break
             if spec.episodes is not None and emu.poll() is not None:
                 time.sleep(0.3)  # the device finished its episodes: let the runtime notice
                 break
