@@ -346,6 +346,7 @@ def run(args: argparse.Namespace) -> int:
     result["iterations"] = args.iterations
     result["seeds"] = seeds
     result["recovery"] = args.recovery
+    result["reused"] = sorted(str(folder) for folder in finished)
     result["note"] = WINDOW_NOTE
     result["wall_s"] = time.monotonic() - start
     result["load_average"] = [round(x, 2) for x in os.getloadavg()]

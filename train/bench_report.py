@@ -152,10 +152,15 @@ def tables(result: dict[str, Any]) -> str:
 
 
 def _learner_targets(
-    algo: str, entry: dict[str, Any], rule_rate: float | None, scripted_km: float | None
+    algo: str,
+    entry: dict[str, Any],
+    rule_rate: float | None,
+    scripted_km: float | None,
+    rule_row: str = "rule",
 ) -> dict:
-    """``algo``'s targets on one run; ``rule_rate`` the rule baseline's collisions per km,
-    ``scripted_km`` the recovering scripted baseline's km of progress per incident."""
+    """``algo``'s targets on one run; ``rule_rate`` the collisions per km of the scripted
+    baseline ``rule_row`` it is held to, ``scripted_km`` the recovering scripted
+    baseline's km of progress per incident."""
     h = headline(entry)
     out: dict[str, bool] = {}
     paper_f1 = TABLE3[algo][3]
@@ -175,7 +180,7 @@ def _learner_targets(
             sensor_free >= TARGET_SENSOR_COLLISION_FREE_KM
         )
     if rule_rate is not None and free is not None:
-        out[f"{algo}_collisions_per_progress_km_le_rule_over_{TARGET_RULE_FACTOR:g}"] = (
+        out[f"{algo}_collisions_per_progress_km_le_{rule_row}_over_{TARGET_RULE_FACTOR:g}"] = (
             rate is not None and rate <= rule_rate / TARGET_RULE_FACTOR
         )
     per_incident = h["progress_km_per_incident"]
@@ -195,17 +200,24 @@ def _learner_targets(
 def targets(result: dict[str, Any], per_seed: dict[str, list[dict[str, Any]]]) -> dict[str, bool]:
     """Each target of the benchmark (``paper.py``): met or not.
 
-    With several training seeds every learner target must hold for every seed.
+    With several training seeds every learner target must hold for every seed. The
+    learners' collisions per km are held to the scripted baseline that drives as they
+    do: with the recovery manoeuvres when they were evaluated with them (``rule`` alone
+    parks by the first wall, and its zero collisions in a few metres are no yardstick).
+    A bench that reused finished runs (``--reuse``) did not time their training, so it
+    has no wall-clock target.
     """
-    rule_rate = headline(result["baselines"]["rule"])["collisions_per_progress_km"]
     scripted = result["baselines"].get(RECOVERY_ROW)
+    rule_row = RECOVERY_ROW if scripted and result.get("recovery") == "on" else "rule"
+    rule_rate = headline(result["baselines"][rule_row])["collisions_per_progress_km"]
     scripted_km = headline(scripted)["progress_km_per_incident"] if scripted else None
     out: dict[str, bool] = {}
     for algo, runs in per_seed.items():
         for entry in runs:
-            for key, ok in _learner_targets(algo, entry, rule_rate, scripted_km).items():
+            for key, ok in _learner_targets(algo, entry, rule_rate, scripted_km, rule_row).items():
                 out[key] = out.get(key, True) and ok
-    out[f"bench_wall_le_{TARGET_BENCH_WALL_S:.0f}_s"] = result["wall_s"] <= TARGET_BENCH_WALL_S
+    if not result.get("reused"):
+        out[f"bench_wall_le_{TARGET_BENCH_WALL_S:.0f}_s"] = result["wall_s"] <= TARGET_BENCH_WALL_S
     return out
 
 

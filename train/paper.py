@@ -42,7 +42,8 @@ TARGET_TABULAR_COLLISION_FREE_KM = 2.0  # [km]
 TARGET_COLLISIONS_PER_KM = 0.1  # [1/km]
 #: Greedy MLP-SARSA's median collision-free progress with a real HC-SR04's imperfections.
 TARGET_SENSOR_COLLISION_FREE_KM = 5.0  # [km]
-#: Every learner has at most 1/this of the rule baseline's collisions per km of progress.
+#: Every learner has at most 1/this of the collisions per km of progress of the scripted
+#: baseline that drives as it does (``rule+recovery`` under the recovery, else ``rule``).
 TARGET_RULE_FACTOR = 10.0
 #: Km of progress per incident (collision or stall) against the scripted baseline driving
 #: with the same recovery manoeuvres: MLP-SARSA makes at least this many times its figure ...

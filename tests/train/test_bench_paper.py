@@ -74,7 +74,11 @@ def test_reuse_evaluates_the_finished_runs_without_training_again(bench):
         "--seeds", "10000-10001", "--no-free-drive", "--json", "--reuse",
     )  # fmt: skip
     assert again.returncode == 0, again.stderr[-3000:]
-    reused = json.loads(again.stdout)["algorithms"]["sarsa"]
+    again_result = json.loads(again.stdout)
+    assert again_result["reused"] == [str(out / "sarsa")]
+    assert not any(k.startswith("bench_wall") for k in again_result["targets"])  # not timed
+    assert any(k.startswith("bench_wall") for k in result["targets"])
+    reused = again_result["algorithms"]["sarsa"]
     first = result["algorithms"]["sarsa"]["eval"]
     assert {**reused["eval"], "wall_s": None} == {**first, "wall_s": None}
     assert (reused["tp"], reused["fp"], reused["fn"]) == (
